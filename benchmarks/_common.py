@@ -1,9 +1,8 @@
 """Shared pieces of the benchmarks: machine description, timing, the default scenario, output.
 
-Every benchmark script imports this module first. It puts the repository root on
-``sys.path`` (so ``python benchmarks/bench_x.py`` works from a checkout without
-installing), turns on float64 in JAX (float32 runs pass float32 leaves explicitly), and
-provides:
+Every benchmark script imports this module first (the package must be installed:
+``pip install -e ".[bench]"``). It turns on float64 in JAX (float32 runs pass float32
+leaves explicitly) and provides:
 
 * ``machine_info()``: CPU model, cores, SIMD flags, clock, memory, library versions,
   the load average, the environment variables that change the numbers;
@@ -27,14 +26,11 @@ import os
 import platform
 import statistics
 import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
@@ -43,7 +39,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxsim._params import Gains, Params  # noqa: E402
+from jaxsim import Gains, Params  # noqa: E402
 
 RESULTS_DIR = ROOT / "benchmarks" / "results"
 T_FINAL = 20.0  # s, the default scenario's horizon (paper reference: reversal at 10 s)
@@ -298,8 +294,7 @@ def forward_fn(simulate_fn: Callable | None = None, *, t_final: float = T_FINAL,
     keeping the state every ``save_every`` steps, and the RMSE of theta1 against the
     reference over those samples (``rmse_arrays``). Jit it at the outermost call.
     """
-    from jaxsim._metrics import rmse_arrays
-    from jaxsim._simulate import simulate
+    from jaxsim import rmse_arrays, simulate
 
     sim = simulate if simulate_fn is None else simulate_fn
 
@@ -329,7 +324,7 @@ def gains_row(gains: Gains, j: int = 0) -> Gains:
 
 def param_vector(params: Params) -> np.ndarray:
     """(21,) float64 parameter values in ``PARAM_FIELDS`` order (for the numba loop)."""
-    from jaxsim._params import PARAM_FIELDS
+    from jaxsim import PARAM_FIELDS
 
     return np.array([float(getattr(params, k)) for k in PARAM_FIELDS], dtype=np.float64)
 
@@ -347,18 +342,18 @@ def paper_reference_steps(n_steps: int, dt: float, t_reverse: float = 10.0) -> n
 
 
 TIGHT = {"method": "LSODA", "rtol": 1e-10, "atol": 1e-12}
-"""The tight reference: jaxsim.reference (scipy, every switch event-located) at these settings."""
+"""The tight reference: jaxsim.scipy_sim (scipy, every switch event-located) at these settings."""
 
 
 def tight_reference(params: Params, gains: Gains, t_final: float = T_FINAL, save_dt: float = DT * SAVE_EVERY,
                     **overrides: Any) -> np.ndarray:
     """(T,) theta1 [rad] of the tight reference on the grid 0, save_dt, ..., t_final."""
-    from jaxsim._references import paper_reference
-    from jaxsim.reference import simulate_reference
+    from jaxsim import paper_reference
+    from jaxsim.scipy_sim import simulate_scipy
 
     t_eval = np.arange(round(t_final / save_dt) + 1) * save_dt
     kw = {**TIGHT, **overrides}
-    res = simulate_reference(params, gains, paper_reference(), t_final=t_final, t_eval=t_eval, **kw)
+    res = simulate_scipy(params, gains, paper_reference(), t_final=t_final, t_eval=t_eval, **kw)
     return res.x[:, 0]
 
 

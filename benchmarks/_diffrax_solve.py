@@ -26,9 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxsim._control import controller_output
-from jaxsim._params import Gains
-from jaxsim._plant import plant_rhs
+from jaxsim import controller_output
+from jaxsim import Gains
+from jaxsim import plant_rhs
 
 _RK4_TABLEAU = diffrax.ButcherTableau(
     c=np.array([0.5, 0.5, 1.0]),

@@ -8,7 +8,7 @@ docs/model.md's; the arithmetic is plain Python floats (``math.sin``), which is 
 fastest way to write a scalar right-hand side for scipy (numpy calls on 8-element arrays
 cost more than the arithmetic).
 
-``jaxsim.reference.simulate_reference`` is the other scipy baseline: the same equations
+``jaxsim.scipy_sim.simulate_scipy`` is the other scipy baseline: the same equations
 with every switch located as an event (what the tight reference uses).
 """
 

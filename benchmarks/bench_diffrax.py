@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from _diffrax_solve import SOLVER_STAGES, solve_batch, solve_one
-from jaxsim._metrics import rmse_arrays
-from jaxsim._simulate import simulate
+from jaxsim import rmse_arrays
+from jaxsim import simulate
 
 FULL = dict(t_final=C.T_FINAL, batches=[1, 64, 1024, 4096], adaptive_batch=4096,
             rtols=[1e-3, 1e-4, 1e-5, 1e-6, 1e-8], repeats=3)

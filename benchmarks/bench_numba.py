@@ -18,11 +18,10 @@ import time
 
 import _common as C  # noqa: I001
 
-import jax.numpy as jnp
 import numpy as np
 
 from _numba_loop import simulate_numba
-from jaxsim._simulate import simulate
+from jaxsim import simulate
 
 FULL = dict(t_final=C.T_FINAL, numba_runs=64, jax_batches=[1, 1024, 4096, 8192], repeats=3)
 SMOKE = dict(t_final=0.02, numba_runs=2, jax_batches=[2], repeats=1)

@@ -48,12 +48,11 @@ def child(argv: list[str]) -> dict:
     import _common as C  # noqa: I001 (after the flag is in the environment)
 
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from jax.sharding import Mesh, PartitionSpec as P
 
     from _numba_loop import simulate_numba
-    from jaxsim._params import Gains
+    from jaxsim import Gains
 
     parser = C.base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--child", action="store_true", help=argparse_hidden())

@@ -32,10 +32,12 @@ import _common as C  # noqa: I001
 import jax
 import jax.numpy as jnp
 
-from jaxsim._control import controller_output
-from jaxsim._integrate import rk4_step
-from jaxsim._params import Gains
-from jaxsim._plant import plant_rhs
+from jaxsim import controller_output
+from jaxsim import INTEGRATORS
+
+rk4_step = INTEGRATORS["rk4"]
+from jaxsim import Gains
+from jaxsim import plant_rhs
 
 FULL = dict(batch=4096, t_final=C.T_FINAL, repeats=3, dtypes=["float64", "float32"])
 SMOKE = dict(batch=4, t_final=0.02, repeats=1, dtypes=["float64"])

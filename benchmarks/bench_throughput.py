@@ -19,12 +19,12 @@ batch-minor layout.
 
 from __future__ import annotations
 
-import _common as C  # noqa: I001  (first: puts the repository on sys.path, enables float64)
+import _common as C  # noqa: I001  (first: enables float64)
 
 import jax
 import jax.numpy as jnp
 
-from jaxsim._params import Gains
+from jaxsim import Gains
 
 # The gradient is ~15-20x the forward time on a 2-core machine (several minutes per run at
 # batch 4096), so it is timed at fewer batches: float64 up to the target's 4096, float32 up to 1024.

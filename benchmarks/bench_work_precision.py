@@ -7,7 +7,7 @@ the gain sweep):
   1 and at batch 4096 (the batch run's time / 4096);
 * scipy ``solve_ivp`` RK45 and LSODA on the closed loop as a reader of the paper would
   write it (``_scipy_loop``: one call, switches as ``if`` statements), several tolerances;
-* scipy with every switch event-located (``jaxsim.reference.simulate_reference``), LSODA at
+* scipy with every switch event-located (``jaxsim.scipy_sim.simulate_scipy``), LSODA at
   several tolerances;
 * diffrax Tsit5 adaptive, if ``bench_diffrax.json`` is in the results folder (its batched
   time per simulation; run bench_diffrax.py first, as run_all.py does).
@@ -33,9 +33,9 @@ import _common as C  # noqa: I001
 import numpy as np
 
 import _scipy_loop
-from jaxsim._references import paper_reference
-from jaxsim._simulate import simulate
-from jaxsim.reference import simulate_reference
+from jaxsim import paper_reference
+from jaxsim import simulate
+from jaxsim.scipy_sim import simulate_scipy
 
 FULL = dict(t_final=C.T_FINAL, dts=[2e-3, 1e-3, 5e-4, 2.5e-4], dtypes=["float64", "float32"], batch=4096, repeats=2,
             scipy_rtols=[1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8], event_rtols=[1e-4, 1e-6, 1e-8], check_tight=True)
@@ -87,7 +87,7 @@ def scipy_points(cfg: dict, params, gains, ref: np.ndarray, repeats: int) -> lis
             C.say(f"scipy {method} rtol {rtol:g}: error {rows[-1]['max_theta1_error_rad']:.2e} rad, {t:.3f} s, "
                   f"{nfev} evaluations")
     for rtol in cfg["event_rtols"]:
-        t, res = _time_numpy(lambda: simulate_reference(params, gains, paper_reference(), t_final=cfg["t_final"],
+        t, res = _time_numpy(lambda: simulate_scipy(params, gains, paper_reference(), t_final=cfg["t_final"],
                                                         t_eval=t_eval, method="LSODA", rtol=rtol, atol=rtol * 1e-2),
                              repeats)
         rows.append({"method": "scipy LSODA + events", "family": "scipy", "setting": f"rtol={rtol:g}", "rtol": rtol,
@@ -190,8 +190,8 @@ def main(argv=None) -> dict:
     m = C.machine_info()
     plot(rows, png, f"default scenario, 20 s; {m['cpu_model']}, {m['cores']} cores, load {m['load_average_1_5_15']}")
     cols = ["method", "setting", "max_theta1_error_rad", "s_per_sim", "nfev"]
-    md = (f"Error: max |theta1 - reference| over 20 s on the 10 ms grid; reference: scipy LSODA rtol 1e-10, "
-          f"every switch event-located"
+    md = ("Error: max |theta1 - reference| over 20 s on the 10 ms grid; reference: scipy LSODA rtol 1e-10, "
+          "every switch event-located"
           + (f" (differs from DOP853 at rtol 1e-12 by {tight['max_difference_to_DOP853_rtol1e-12_rad']:.1e} rad)"
              if "max_difference_to_DOP853_rtol1e-12_rad" in tight else "")
           + ". Time: min over repeats; batched rows give batch time / batch.\n\n![work-precision](work_precision.png)\n\n"

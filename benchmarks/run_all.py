@@ -22,7 +22,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["bench_compile", "bench_throughput", "bench_numba", "bench_diffrax", "bench_work_precision",
-           "bench_gradient", "bench_roofline", "bench_proposed", "bench_parallel"]
+           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select"]
 
 
 def _load(out: Path, name: str) -> dict | None:
@@ -37,15 +37,10 @@ def _fmt(v, spec: str = ".3g") -> str:
 def summarize(out: Path) -> str:
     """The targets table from the results JSON files in ``out``."""
     data = {n: _load(out, n) for n in SCRIPTS}
-    tp, cp, nb, dx, wp, gr, rf, pr, pl = (data[n] for n in ("bench_throughput", "bench_compile", "bench_numba",
-                                                             "bench_diffrax", "bench_work_precision", "bench_gradient",
-                                                             "bench_roofline", "bench_proposed", "bench_parallel"))
+    tp, cp, nb, dx, wp, gr, rf, pl = (data[n] for n in ("bench_throughput", "bench_compile", "bench_numba",
+                                                         "bench_diffrax", "bench_work_precision", "bench_gradient",
+                                                         "bench_roofline", "bench_parallel"))
     big = 4096
-    # An estimate for a proposal not yet in the core: the measured ratio times its measured speed-up.
-    s_prop = None
-    if pr and pr.get("core_state") == "original":
-        hit = [r for r in pr["rows"] if r["batch"] == big and r["dtype"] == "float64"]
-        s_prop = hit[0]["speedup"] if hit else None
     rows = []
     if wp:
         m = wp["summary"]
@@ -53,27 +48,27 @@ def summarize(out: Path) -> str:
         detail = "; ".join(f"{k} {v['setting']}: {v['jaxsim_sims_per_s_ratio']:.0f}x" for k, v in m["matched"].items()
                            if v and k.startswith("scipy"))
         rows.append(("simulations/s vs the scipy loop at matched accuracy", ">= 1000x", _fmt(ratio, ".0f") + "x",
-                     ratio is not None and ratio >= 1000, s_prop,
+                     ratio is not None and ratio >= 1000,
                      f"jaxsim float64 dt = 1 ms, batch {m['jaxsim']['batch']}, error {m['jaxsim']['error_rad']:.1e} rad, "
                      f"against the fastest scipy setting at least as accurate ({detail})"))
     if nb:
         r = [x for x in nb["rows"] if x["impl"].startswith("jaxsim") and x["batch"] == big]
         ratio = r[0]["ratio_to_numba"] if r else None
         rows.append(("steps/s vs the numba scalar loop", ">= 5x", _fmt(ratio, ".2f") + "x",
-                     ratio is not None and ratio >= 5, s_prop,
+                     ratio is not None and ratio >= 5,
                      f"plain `simulate`, batch {big}: {(r[0]['steps_per_s'] / 1e6 if r else float('nan')):.1f} M steps/s; "
                      f"numba {nb['rows'][0]['steps_per_s'] / 1e6:.1f} M steps/s (1 thread)"))
     if pl and pl.get("best"):
         b = pl["best"]
         rows.append(("steps/s vs numba, both cores (user-level sharding + chunks)", ">= 5x",
-                     f"{b['ratio_to_numba']:.2f}x", b["ratio_to_numba"] >= 5, None,
+                     f"{b['ratio_to_numba']:.2f}x", b["ratio_to_numba"] >= 5,
                      f"bench_parallel: {b['config']}, {b['steps_per_s'] / 1e6:.1f} M steps/s vs numba "
                      f"{pl['numba_steps_per_s'] / 1e6:.1f} M steps/s measured in the same process"))
     if dx:
         f = [x for x in dx["fixed"] if x["batch"] == big]
         ratio = f[0]["jaxsim_over_diffrax"] if f else None
         rows.append(("steps/s vs diffrax, same step count", ">= 3x", _fmt(ratio, ".2f") + "x",
-                     ratio is not None and ratio >= 3, s_prop,
+                     ratio is not None and ratio >= 3,
                      f"RK4 tableau, dt = 1 ms, batch {big}; adaptive Tsit5 at matched accuracy: "
                      f"{_fmt(dx['summary'].get('matched_ratio'), '.2f')}x"))
     if tp:
@@ -84,7 +79,7 @@ def summarize(out: Path) -> str:
             extra = "; bench_gradient: " + ", ".join(f"{k} " + (f"{v:.2f}x" if v is not None else "not run (memory)") for k, v in
                                                       gr["summary"]["grad_over_forward"].items() if k != "forward")
         rows.append(("value-and-grad time / forward time", "<= 4x", _fmt(ratio, ".2f") + "x",
-                     ratio is not None and ratio <= 4, None, f"batch {big}, checkpoint=True{extra}"))
+                     ratio is not None and ratio <= 4, f"batch {big}, checkpoint=True{extra}"))
     if cp:
         for kind in ("forward", "forward+grad"):
             c = [r["compile_s"] for r in cp["rows"] if r["kind"] == kind]
@@ -92,29 +87,19 @@ def summarize(out: Path) -> str:
                 continue
             flat = max(v["max_over_min"] for k, v in cp["summary"].items() if k.startswith(kind + "/"))
             rows.append((f"compile time ({kind}), flat in horizon and batch", "< 5 s, flat",
-                         f"{min(c):.2f}-{max(c):.2f} s", max(c) < 5 and flat < 2, None,
+                         f"{min(c):.2f}-{max(c):.2f} s", max(c) < 5 and flat < 2,
                          f"largest max/min within a sweep {flat:.2f} (1-100 s at batch 64; batch 1-8192 at 20 s)"))
     lines = ["# Benchmark summary: targets of issue 6", "",
              "At batch 4096, float64, dt = 1 ms, on the machine below; every number from the results files in "
              "this folder."]
-    if s_prop:
-        lines.append("\"with proposal\": the measured ratio times the measured speed-up of `proposed_core.diff` at "
-                     "batch 4096 (bench_proposed.py), an estimate until the core has it.")
     lines.append("")
     machine = next((d["machine"] for d in data.values() if d), None)
     if machine:
         lines += [f"Machine: {machine['cpu_model']}, {machine['cores']} cores, {machine['clock_ghz']:.2f} GHz, "
                   f"{machine['memory_gib']:.0f} GiB, JAX {machine['jax']}; SIMD {', '.join(machine['simd_flags'])}.", ""]
-    head = "| target | wanted | measured | met |" + (" with proposal |" if s_prop else "") + " how |"
-    lines += [head, "|---|---|---|---|" + ("---|" if s_prop else "") + "---|"]
-    for name, want, got, ok, s, how in rows:
-        cell = ""
-        if s_prop:
-            try:
-                cell = f" ~{float(got.rstrip('x')) * s:.3g}x |" if s else " |"
-            except ValueError:
-                cell = " |"
-        lines.append(f"| {name} | {want} | {got} | {'yes' if ok else 'no'} |{cell} {how} |")
+    lines += ["| target | wanted | measured | met | how |", "|---|---|---|---|---|"]
+    for name, want, got, ok, how in rows:
+        lines.append(f"| {name} | {want} | {got} | {'yes' if ok else 'no'} | {how} |")
     if rf:
         r64 = next(r for r in rf["rows"] if r["dtype"] == "float64")
         lines += ["", f"The limit: {r64['hand_flops_per_step']} flops per RK4 step (by hand; XLA counts "

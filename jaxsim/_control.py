@@ -7,10 +7,9 @@ differ. Everything is elementwise: gains arrive mode-first, ``kp[k]`` of shape (
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from ._modes import GAP, NEGATIVE_CONTACT, mesh_deflections, mode_from_deflection, mode_weights
+from ._modes import mesh_deflections, mode_from_deflection, mode_weights, select_mode
 
 CONTROLLERS = ("switched", "drive_only")
 
@@ -43,8 +42,9 @@ def pid_commands(e, q, xf, p, kp, ki, kd, n_filter, *, controller: str, weights=
     elif controller == "switched":
         # Algorithm 2: drive from ctr0 in p = 0, 1 and from ctr2 in p = 2; anti-drive from
         # ctr1 in the gap only.
-        v_d = jnp.where(p == NEGATIVE_CONTACT, pid[2], pid[0])
-        v_a = jnp.where(p == GAP, pid[1], jnp.zeros_like(pid[1]))
+        zero = jnp.zeros_like(pid[1])
+        v_d = select_mode(p, pid[0], pid[0], pid[2])
+        v_a = select_mode(p, zero, pid[1], zero)
     elif controller == "drive_only":
         v_d = pid[0]
         v_a = jnp.zeros_like(pid[0])

@@ -33,3 +33,5 @@ def rk4_step(f: Callable, t, y, dt):
 
 
 INTEGRATORS = {"euler": euler_step, "heun": heun_step, "rk4": rk4_step}
+METHODS: tuple[str, ...] = tuple(INTEGRATORS)
+"""The ``method`` names ``simulate`` accepts."""

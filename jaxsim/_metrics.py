@@ -27,6 +27,7 @@ reductions over the last (sample) axis and accept leading batch axes.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -43,6 +44,8 @@ __all__ = [
     "count_switches",
     "control_energy",
     "effort",
+    "cvar",
+    "STEP_FIELDS",
 ]
 
 
@@ -80,6 +83,10 @@ class StepInfo(NamedTuple):
     undershoot: jax.Array
     peak: jax.Array
     peak_time: jax.Array
+
+
+STEP_FIELDS: tuple[str, ...] = StepInfo._fields
+"""The MATLAB ``stepinfo`` fields, in order: rise_time ... peak_time."""
 
 
 # --------------------------------------------------------------------------------------
@@ -408,7 +415,7 @@ def segment_stepinfo(
 
     Segment ``k`` holds the samples with ``segment_starts[k] <= t < segment_starts[k+1]``
     (the last runs to the end), matching the right-continuous staircase of
-    ``jaxsim._references.PiecewiseConstant``; a sample within a few ulps of a start time
+    ``jaxsim._signals.PiecewiseConstant``; a sample within a few ulps of a start time
     counts as at it. For each segment:
 
     * ``yinit`` = ``y`` at the segment's first sample (the output when the reference
@@ -556,3 +563,43 @@ def effort(t, v):
     """
     v = jnp.asarray(v)
     return _trapezoid(t, v * v)
+
+
+def cvar(values, alpha: float = 0.95):
+    """Conditional value at risk at level ``alpha``: the mean of the worst ``1 - alpha``.
+
+    The empirical CVaR of Rockafellar and Uryasev (2000), alpha being the confidence
+    level as in their paper: of n samples the largest floor((1 - alpha) n) count fully
+    and the next one with the fractional remainder, all divided by (1 - alpha) n. It
+    equals ``VaR + mean(max(x - VaR, 0)) / (1 - alpha)`` with VaR the alpha quantile
+    (inverted CDF). ``alpha = 0`` is the mean; ``alpha >= 1 - 1/n`` is the maximum.
+    Larger values are worse. Differentiable almost everywhere (through the sort), and
+    jittable.
+
+    Args:
+        values: (n,) per-sample losses, e.g. RMSE [rad] (any shape; flattened).
+        alpha: confidence level in [0, 1) (a Python float: it fixes the weights).
+
+    Returns:
+        Scalar CVaR in the units of ``values``: a JAX scalar for a JAX array, a Python
+        float for host data (numpy arrays, lists).
+    """
+    alpha = float(alpha)
+    if not (0.0 <= alpha < 1.0):
+        raise ValueError(f"cvar: alpha is the confidence level, in [0, 1) (0.95: the worst 5 %), got {alpha!r}")
+    # Host data (numpy, lists) stays in numpy float64 whatever JAX's precision mode.
+    xp = jnp if isinstance(values, jax.Array) else np
+    values = xp.ravel(xp.asarray(values, dtype=None if xp is jnp else float))
+    n = values.shape[0]
+    if n == 0:
+        raise ValueError("cvar needs at least one value")
+    k = (1.0 - alpha) * n
+    full = min(n, int(math.floor(k + 1e-9)))
+    w = np.zeros(n)
+    w[:full] = 1.0
+    if full < n:
+        w[full] = k - full
+    w /= k
+    worst_first = -xp.sort(-values)
+    out = xp.sum(xp.asarray(w, values.dtype) * worst_first)
+    return out if xp is jnp else float(out)

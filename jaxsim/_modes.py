@@ -32,6 +32,27 @@ def mesh_deflections(theta1, omega1, theta_p, omega_p, params):
     return r3, r3dot, r3 + params.B / params.r2
 
 
+def select_mode(p, if_positive, if_gap, if_negative):
+    """The value of the active contact mode, elementwise: the one place modes are selected.
+
+    Args:
+        p: int32 contact mode (0 positive contact, 1 gap, 2 negative contact), any shape.
+        if_positive, if_gap, if_negative: values for each mode, broadcastable with ``p``.
+
+    Returns:
+        ``if_positive`` where p = 0, ``if_gap`` where p = 1, ``if_negative`` where p = 2.
+
+    Every branch is computed (as any select under vmap): the caller keeps each one finite.
+
+    Nested ``jnp.where`` (two elementwise selects): benchmarks/bench_mode_select.py times
+    the whole 20 s default scenario with each construct in this one place. ``lax.select_n``
+    on the integer mode runs at the same speed (0.996-1.016x, the same 77 fused kernels),
+    ``jnp.select`` 1.15-1.66x slower (92 kernels: it lowers to a reduction over the stacked
+    conditions), batch 1024 and 4096, float64 and float32, on a 2-core Xeon.
+    """
+    return jnp.where(p == POSITIVE_CONTACT, if_positive, jnp.where(p == NEGATIVE_CONTACT, if_negative, if_gap))
+
+
 def mode_from_deflection(r3, r4) -> jax.Array:
     """Contact mode from the deflections: 0 if r3 >= 0, else 2 if r4 <= 0, else 1.
 
@@ -39,8 +60,6 @@ def mode_from_deflection(r3, r4) -> jax.Array:
     r1 theta1 >= r2 theta_p  <=>  r3 >= 0, and r1 theta1 <= r2 theta_p - B  <=>  r4 <= 0.
     The boundaries belong to the contact modes. With B = 0 there is no gap mode.
     """
-    # Nested where, not jnp.select: select lowers to a reduction over the stacked
-    # conditions, which XLA's CPU backend runs as separate kernels.
     p = jnp.where(r3 >= 0, POSITIVE_CONTACT, jnp.where(r4 <= 0, NEGATIVE_CONTACT, GAP))
     return p.astype(jnp.int32)
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Any, Mapping
 
 import jax
@@ -46,6 +45,9 @@ _PARAM_TABLE: tuple[tuple[str, str, str, float, str], ...] = (
 )
 
 PARAM_FIELDS: tuple[str, ...] = tuple(row[0] for row in _PARAM_TABLE)
+GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k in range(3)) + ("N",)
+"""The gains in table form (``Gains.to_flat``): per-mode gains (mode 0 positive contact,
+1 gap, 2 negative contact) and the derivative filter N."""
 PARAM_UNITS: dict[str, str] = {row[0]: row[2] for row in _PARAM_TABLE}
 PARAM_DOCS: dict[str, str] = {row[0]: f"{row[1]} [{row[2]}] ({row[4]})" for row in _PARAM_TABLE}
 
@@ -230,6 +232,38 @@ class Gains:
         dtype = _default_float() if dtype is None else dtype
         return cls(*(jnp.asarray(v, dtype=dtype) for v in (kp, ki, kd, N)))
 
+    def to_flat(self) -> dict[str, Any]:
+        """The gains as a flat dict keyed by ``GAIN_FIELDS`` (``kp0`` ... ``kd2``, ``N``).
+
+        The table form (sweep columns, CSV, JSON): ``kp0`` is ``kp[..., 0]``. Values are
+        the (possibly batched, possibly traced) array leaves.
+        """
+        out = {f"{name}{k}": getattr(self, name)[..., k] for name in ("kp", "ki", "kd") for k in range(3)}
+        out["N"] = self.N
+        return out
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any], dtype: Any = None, default: "Gains | None" = None) -> "Gains":
+        """Inverse of :meth:`to_flat`; fields missing from ``values`` come from ``default``.
+
+        Args:
+            values: mapping with any of ``GAIN_FIELDS``; each value a scalar or a batch.
+            dtype: floating dtype (default as ``Params.default``).
+            default: gains for the fields not given (default ``Gains.default()``).
+        """
+        extra = [k for k in values if k not in GAIN_FIELDS]
+        if extra:
+            raise ValueError(f"Gains.from_flat: unknown field(s) {extra}; fields: {GAIN_FIELDS}")
+        dtype = _default_float() if dtype is None else dtype
+        base = (cls.default(dtype) if default is None else default).to_flat()
+        base.update(values)
+        arrays = {}
+        for name in ("kp", "ki", "kd"):
+            cols = [jnp.asarray(base[f"{name}{k}"], dtype) for k in range(3)]
+            shape = jnp.broadcast_shapes(*(c.shape for c in cols))
+            arrays[name] = jnp.stack([jnp.broadcast_to(c, shape) for c in cols], axis=-1)
+        return cls(**arrays, N=jnp.asarray(base["N"], dtype))
+
     def validate(self) -> "Gains":
         """Raise ``ValueError`` if a gain array is not (..., 3), is NaN, or N <= 0."""
         for k in ("kp", "ki", "kd"):
@@ -259,6 +293,17 @@ _DEFAULT_GAINS = (
     (20.5591261, 8666.48307, 20.5591261),  # ki [V/(rad s)]
     (8.13611754, 967.284021, 8.13611754),  # kd [V s/rad]
 )
+DEFAULT_GAINS_DESIGN = {
+    "form": "PID2Z",
+    "crossovers": (8.36, 23.4867, 8.36),  # rad/s, modes 0, 1, 2
+    "phase_margins": (60.0, 60.0, 60.0),  # deg
+    "N": 100.0,  # rad/s
+}
+"""How ``Gains.default()`` was designed: ``pidtune_modes(Params.default(), **DEFAULT_GAINS_DESIGN)``
+returns it (tests/test_pidtune.py). The crossovers are the paper's Table 2 frequencies
+read as rad/s (8.36 for both contact modes, whose linearisations coincide in the
+corrected model; 23.4867 for the gap), each with MATLAB's default 60 deg margin."""
+
 DEFAULT_GAINS_SOURCE = (
     "double-real-zero PID with derivative filter N = 100 rad/s, 60 deg phase margin at "
     "8.36 rad/s (modes 0, 2: drive, contact) and 23.4867 rad/s (mode 1: anti-drive, gap), "

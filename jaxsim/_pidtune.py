@@ -44,10 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._linearize import StateSpace, mode_plant, tf2ss
+from ._params import DEFAULT_GAINS_DESIGN
 
 __all__ = [
-    "PIDGains",
-    "TuneInfo",
+    "PID",
+    "PidtuneInfo",
     "LoopMargins",
     "FORMS",
     "DESIGN_FOCUS_WEIGHTS",
@@ -58,7 +59,7 @@ __all__ = [
     "closed_loop_matrix",
     "closed_loop_poles",
     "pidf_objective",
-    "tune_modes",
+    "pidtune_modes",
 ]
 
 FORMS = ("PI", "PID2Z", "PIDF")
@@ -73,7 +74,7 @@ EFFORT_WEIGHT = 0.01
 MAX_SENSITIVITY_PEAK = 2.0
 
 
-class PIDGains(NamedTuple):
+class PID(NamedTuple):
     """Parallel PID gains C(s) = kp + ki / s + kd s / (1 + s / N).
 
     Attributes:
@@ -86,6 +87,16 @@ class PIDGains(NamedTuple):
     ki: float
     kd: float
     N: float = math.inf
+
+    @classmethod
+    def from_gains(cls, gains, mode: int) -> "PID":
+        """Mode ``mode``'s loop of a (one-set) ``jaxsim.Gains``: the PID it applies in that mode."""
+        if mode not in (0, 1, 2):
+            raise ValueError(f"mode must be 0, 1 or 2, got {mode!r}")
+        k = [np.asarray(getattr(gains, f)) for f in ("kp", "ki", "kd")]
+        if any(a.shape != (3,) for a in k) or np.ndim(gains.N) != 0:
+            raise ValueError("PID.from_gains needs one gain set: kp, ki, kd of shape (3,) and a scalar N")
+        return cls(float(k[0][mode]), float(k[1][mode]), float(k[2][mode]), float(gains.N))
 
     def freqresp(self, w) -> np.ndarray:
         """C(j w) at angular frequencies ``w`` [rad/s] (numpy, complex)."""
@@ -119,7 +130,7 @@ class LoopMargins(NamedTuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class TuneInfo:
+class PidtuneInfo:
     """What was asked of the tuner and what the tuned loop achieves.
 
     Attributes:
@@ -289,7 +300,7 @@ def _pm_of(l):
     return np.remainder(np.angle(l, deg=True), 360.0) - 180.0
 
 
-def loop_margins(plant, gains: PIDGains, w=None) -> LoopMargins:
+def loop_margins(plant, gains: PID, w=None) -> LoopMargins:
     """Gain crossovers, phase margins, gain margins and Ms of L = C P.
 
     Crossings are found as sign changes on a dense log grid (default: 6000 points from
@@ -299,7 +310,7 @@ def loop_margins(plant, gains: PIDGains, w=None) -> LoopMargins:
 
     Args:
         plant: SISO ``StateSpace`` or (num, den).
-        gains: ``PIDGains``.
+        gains: ``PID``.
         w: optional increasing frequency grid [rad/s].
 
     Returns:
@@ -342,7 +353,7 @@ def loop_margins(plant, gains: PIDGains, w=None) -> LoopMargins:
     return LoopMargins(wgc, pms, crossover, pm, wpc, gms, ms)
 
 
-def closed_loop_matrix(plant, gains: PIDGains) -> np.ndarray:
+def closed_loop_matrix(plant, gains: PID) -> np.ndarray:
     """State matrix of the unit-feedback loop with the simulator's PID, reference 0.
 
     State [x (n), q, xf]: q' = e, xf' = N (e - xf), u = kp e + ki q + kd N (e - xf),
@@ -381,7 +392,7 @@ def _hidden_modes(sys: StateSpace, tol: float = 1e-8) -> np.ndarray:
     return lam[(obs < tol) | (ctr < tol)]
 
 
-def closed_loop_poles(plant, gains: PIDGains):
+def closed_loop_poles(plant, gains: PID):
     """Poles of the tuned loop, controller states included, hidden plant modes apart.
 
     Returns:
@@ -414,7 +425,7 @@ def _objective_terms(p, c, w, wc, p_wc, weight):
     return np.mean(weight * track + (1.0 - weight) * dist + EFFORT_WEIGHT * effort, axis=-1)
 
 
-def pidf_objective(plant, gains: PIDGains, wc: float, design_focus: str = "balanced", n: int = 400) -> float:
+def pidf_objective(plant, gains: PID, wc: float, design_focus: str = "balanced", n: int = 400) -> float:
     """The PIDF score (lower is better), averaged over 400 log-spaced frequencies in [wc/100, 100 wc].
 
     score = mean_w [ w_T |T - wc/(s + wc)|^2 + (1 - w_T) |P S|^2 / |P(j wc)|^2
@@ -476,7 +487,7 @@ def _pidf_search(sys, wc, phase_margin, design_focus):
         stable = np.zeros(kp.shape, dtype=bool)
         cand = np.flatnonzero(ok & pm_ok & np.isfinite(score))
         if cand.size:
-            mats = np.stack([closed_loop_matrix(sys, PIDGains(kp[i], ki[i], kd[i], nf[i])) for i in cand])
+            mats = np.stack([closed_loop_matrix(sys, PID(kp[i], ki[i], kd[i], nf[i])) for i in cand])
             eig = np.linalg.eigvals(mats)
             hidden = _hidden_modes(sys)
             # hidden modes stay eigenvalues: ignore eigenvalues that match one
@@ -511,7 +522,7 @@ def _pidf_search(sys, wc, phase_margin, design_focus):
             score, gains, coords, best = score_r, gains_r, coords_r, k
         d_extra, d_split, d_ltau = d_extra / 2.5, d_split / 2.5, d_ltau / 2.5
     kp, ki, kd, nf = (float(g[best]) for g in gains)
-    return PIDGains(kp, ki, kd, nf), float(score[best])
+    return PID(kp, ki, kd, nf), float(score[best])
 
 
 # --------------------------------------------------------------------------------------
@@ -523,10 +534,10 @@ def _tune_at(sys, wc, phase_margin, form, N, design_focus):
     p_wc = complex(_np_freqresp(sys, wc)[0])
     if form == "PI":
         kp, ki = pi_gains(jnp.asarray(p_wc), wc, phase_margin)
-        return PIDGains(float(kp), float(ki), 0.0, math.inf), None
+        return PID(float(kp), float(ki), 0.0, math.inf), None
     if form == "PID2Z":
         kp, ki, kd = pid2z_gains(jnp.asarray(p_wc), wc, phase_margin, N)
-        return PIDGains(float(kp), float(ki), float(kd), math.inf if N is None else float(N)), None
+        return PID(float(kp), float(ki), float(kd), math.inf if N is None else float(N)), None
     return _pidf_search(sys, wc, phase_margin, design_focus)
 
 
@@ -583,7 +594,7 @@ def pidtune(plant, wc: Optional[float] = None, phase_margin: float = 60.0, form:
         design_focus: PIDF score weighting, a key of ``DESIGN_FOCUS_WEIGHTS``.
 
     Returns:
-        ``(gains, info)``: ``PIDGains`` and ``TuneInfo``.
+        ``(gains, info)``: ``PID`` and ``PidtuneInfo``.
 
     Raises:
         ValueError: bad arguments, an unreachable phase for the form at ``wc`` (e.g. PI
@@ -616,7 +627,7 @@ def pidtune(plant, wc: Optional[float] = None, phase_margin: float = 60.0, form:
     poles, hidden = closed_loop_poles(sys, gains)
     ol = np.linalg.eigvals(sys.A)
     ol_unstable = np.array([p for p in ol if p.real > 0 and np.min(np.abs(hidden - p), initial=np.inf) > 1e-9 * max(1, abs(p))])
-    info = TuneInfo(
+    info = PidtuneInfo(
         form=form,
         requested_crossover=wc,
         crossover_source=source,
@@ -637,18 +648,10 @@ def pidtune(plant, wc: Optional[float] = None, phase_margin: float = 60.0, form:
 # The three mode controllers of the switched PID
 # --------------------------------------------------------------------------------------
 
-# The project's targets (docs/model.md and Params' default gains): Table 2's crossover
-# frequencies read as rad/s, 8.36 for the contact modes (0 and 2 have the same
-# linearisation in the corrected model, so Table 2's 46.28 rad/s row for mode 2 has no
-# counterpart) and 23.4867 for the gap, each with MATLAB's default 60 deg margin.
-DEFAULT_CROSSOVERS = (8.36, 23.4867, 8.36)
-DEFAULT_PHASE_MARGINS = (60.0, 60.0, 60.0)
-DEFAULT_FILTER = 100.0
-
-
-def tune_modes(params, crossovers: Sequence[Optional[float]] = DEFAULT_CROSSOVERS,
-               phase_margins: Sequence[float] = DEFAULT_PHASE_MARGINS, *, form: str = "PID2Z",
-               N: Optional[float] = DEFAULT_FILTER, design_focus: str = "balanced"):
+def pidtune_modes(params, crossovers: Sequence[Optional[float]] = DEFAULT_GAINS_DESIGN["crossovers"],
+                  phase_margins: Sequence[float] = DEFAULT_GAINS_DESIGN["phase_margins"], *,
+                  form: str = DEFAULT_GAINS_DESIGN["form"], N: Optional[float] = DEFAULT_GAINS_DESIGN["N"],
+                  design_focus: str = "balanced"):
     """Tune the three mode controllers of the switched PID on their linearised plants.
 
     Mode k's controller is tuned on ``mode_plant(params, k)``: V_d -> theta1 in contact
@@ -657,7 +660,8 @@ def tune_modes(params, crossovers: Sequence[Optional[float]] = DEFAULT_CROSSOVER
 
     Args:
         params: ``Params`` (scalar leaves).
-        crossovers: (3,) target crossovers [rad/s] per mode (None: chosen by pidtune).
+        crossovers: (3,) target crossovers [rad/s] per mode (None: chosen by pidtune);
+            the default is the design of ``Gains.default()`` (``DEFAULT_GAINS_DESIGN``).
         phase_margins: (3,) target phase margins [deg].
         form, N, design_focus: passed to ``pidtune``. ``N`` is the filter the simulator
             applies to every mode (Gains.N is shared), so the loops are tuned with it.
@@ -666,15 +670,17 @@ def tune_modes(params, crossovers: Sequence[Optional[float]] = DEFAULT_CROSSOVER
 
     Returns:
         ``(gains, infos)``: ``jaxsim.Gains`` (kp, ki, kd of shape (3,), N) and the three
-        ``TuneInfo``. PIDF picks a filter per mode; the Gains get mode 0's (the simulator
+        ``PidtuneInfo``. PIDF picks a filter per mode; the Gains get mode 0's (the simulator
         has one N) and the infos keep each.
     """
     from ._params import Gains
 
+    if len(crossovers) != 3 or len(phase_margins) != 3:
+        raise ValueError("pidtune_modes needs three crossovers and three phase margins (modes 0, 1, 2)")
     results = [pidtune(mode_plant(params, k), crossovers[k], phase_margins[k], form, N=N,
                        design_focus=design_focus) for k in range(3)]
     g = [r[0] for r in results]
-    n_filter = g[0].N if not math.isinf(g[0].N) else (DEFAULT_FILTER if N is None else N)
+    n_filter = g[0].N if not math.isinf(g[0].N) else (DEFAULT_GAINS_DESIGN['N'] if N is None else N)
     gains = Gains.from_arrays([x.kp for x in g], [x.ki for x in g], [x.kd for x in g], n_filter,
                               dtype=jnp.result_type(params.m))
     return gains, [r[1] for r in results]

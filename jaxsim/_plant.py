@@ -9,10 +9,9 @@ the minor (contiguous) axis, which is what XLA's CPU backend vectorises.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from ._modes import GAP, NEGATIVE_CONTACT, POSITIVE_CONTACT, mesh_deflections, mode_from_deflection
+from ._modes import mesh_deflections, mode_from_deflection, select_mode
 
 CONTACT_LAWS = ("linear", "no_pull")
 
@@ -49,7 +48,7 @@ def mesh_torque(r3, r3dot, r4, p, params, contact_law: str = "linear", weights=N
     if weights is not None:
         w0, _, w2 = weights
         return w0 * tau_pos + w2 * tau_neg
-    return jnp.where(p == POSITIVE_CONTACT, tau_pos, jnp.where(p == NEGATIVE_CONTACT, tau_neg, jnp.zeros_like(tau_pos)))
+    return select_mode(p, tau_pos, jnp.zeros_like(tau_pos), tau_neg)
 
 
 def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connected: bool = True, weights=None):
@@ -87,22 +86,6 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
     return jnp.stack([omega1, d_omega1, omega_p, d_omega_p, d_i_d, d_i_a])
 
 
-def plant_vector_field(t, x, u, params, *, contact_law: str = "linear", anti_drive_connected: bool = True):
-    """The hybrid plant dx/dt = f(x, u, p(x)) in python-control's ``updfcn(t, x, u, params)`` order.
-
-    Args:
-        t: time [s] (unused: the plant is autonomous).
-        x: (6, *batch) state; u: (2, *batch) voltages [V]; params: ``Params``.
-
-    Returns:
-        (6, *batch) derivative, with the contact mode p chosen by Algorithm 1.
-    """
-    del t
-    r3, _, r4 = mesh_deflections(x[0], x[1], x[2], x[3], params)
-    p = mode_from_deflection(r3, r4)
-    return plant_rhs(x, u, p, params, contact_law=contact_law, anti_drive_connected=anti_drive_connected)
-
-
 def energy(params, x):
     """Stored energy of the plant [J] (docs/model.md, "Energy").
 
@@ -120,7 +103,7 @@ def energy(params, x):
     n = params.r1 / params.r2
     kbar = params.K * params.r1 * params.r2
     inertia = params.m * params.l**2 + params.J_B + params.J_s
-    deflection = jnp.where(p == POSITIVE_CONTACT, r3, jnp.where(p == NEGATIVE_CONTACT, r4, jnp.zeros_like(r3)))
+    deflection = select_mode(p, r3, jnp.zeros_like(r3), r4)
     return (
         0.5 * inertia * omega1**2
         + 0.5 * params.J_p * omega_p**2
@@ -131,4 +114,4 @@ def energy(params, x):
     )
 
 
-__all__ = ["CONTACT_LAWS", "GAP", "mesh_torque", "plant_rhs", "plant_vector_field", "energy"]
+__all__ = ["CONTACT_LAWS", "mesh_torque", "plant_rhs", "energy"]

@@ -27,7 +27,7 @@ from ._integrate import INTEGRATORS
 from ._modes import mesh_deflections, mode_from_deflection, mode_weights
 from ._params import Gains, Params
 from ._plant import CONTACT_LAWS, plant_rhs
-from ._references import Samples, paper_reference
+from ._signals import Samples, paper_reference
 
 DEFAULT_DT = 1e-3  # s; see docs/numerics.md for the accuracy this gives
 DEFAULT_T_FINAL = 20.0  # s

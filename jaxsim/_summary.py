@@ -1,19 +1,75 @@
-"""Metrics of a whole ``Trajectory``: RMSE, per-segment step metrics, switches, energy.
+"""The metrics of a run: one vocabulary for ``summarize``, sweeps, tuning and reports.
 
-Thin wrappers over the array metrics of ``_metrics``; batched trajectories give batched
-results (leading axes), and everything except the automatic segment detection traces.
+``METRICS`` names every per-run metric with its unit and definition; ``summarize``
+computes all of them from a ``Trajectory`` (any batch shape). Sweeps store exactly these
+columns, tuning losses and study reports use these names, and nothing else defines a
+metric.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._metrics import control_energy, count_switches, effort, rmse_arrays, segment_starts_from_ref, segment_stepinfo
+from ._metrics import STEP_FIELDS, control_energy, count_switches, effort, rmse_arrays, segment_starts_from_ref, segment_stepinfo
+from ._modes import GAP
 from ._simulate import Trajectory
+
+FAILURE_ERROR = math.pi / 2
+"""A run whose tracking error |theta1 - r| ever exceeds this [rad] has lost the pendulum."""
+
+# name -> (unit, definition). Step metrics per reference segment k are ``seg{k}_<field>``
+# with the fields and units of ``STEP_UNITS``.
+METRICS: dict[str, tuple[str, str]] = {
+    "rmse": ("rad", "sqrt(mean((theta1 - r)^2)) over the saved samples (the paper's RMSE)"),
+    "max_abs_error": ("rad", "max |theta1 - r| over the saved samples"),
+    "final_abs_error": ("rad", "|theta1 - r| at the last sample"),
+    "mode_switches": ("count", "changes of the contact mode between consecutive saved samples"),
+    "gap_entries": ("count", "saved samples in the gap (p = 1) whose predecessor is not"),
+    "time_in_gap": ("s", "sum over saved samples in the gap of the interval that follows each (left Riemann sum)"),
+    "peak_V_d": ("V", "max |V_d| (applied, after saturation)"),
+    "peak_V_a": ("V", "max |V_a| (applied, after saturation)"),
+    "peak_i_d": ("A", "max |i_d|"),
+    "peak_i_a": ("A", "max |i_a|"),
+    "energy_d": ("J", "integral |V_d i_d| dt, trapezoid rule (regenerated power counts as spent)"),
+    "energy_a": ("J", "integral |V_a i_a| dt, trapezoid rule"),
+    "effort_d": ("V^2 s", "integral V_d^2 dt, trapezoid rule"),
+    "effort_a": ("V^2 s", "integral V_a^2 dt, trapezoid rule"),
+    "diverged": ("bool", "the state left divergence_threshold or became non-finite (floats NaN, counts -1)"),
+    "lost": ("bool", "not diverged, but |theta1 - r| > pi/2 rad at some sample"),
+    "not_settled": ("bool", "neither, but theta1 is outside the settling band of the last segment at t_final"),
+    "failed": ("bool", "diverged or lost or not_settled (the causes are exclusive, in this order)"),
+}
+
+STEP_UNITS: dict[str, str] = {
+    "rise_time": "s", "transient_time": "s", "settling_time": "s", "settling_min": "rad", "settling_max": "rad",
+    "overshoot": "%", "undershoot": "%", "peak": "rad", "peak_time": "s",
+}
+"""Units of the per-segment step metrics ``seg{k}_<field>`` (MATLAB ``stepinfo`` fields)."""
+
+_FLAGS = ("diverged", "lost", "not_settled", "failed")
+
+
+def metric_names(n_segments: int) -> list[str]:
+    """Every metric key for a reference with ``n_segments`` constant pieces, in output order."""
+    head = ["rmse", "max_abs_error", "final_abs_error"]
+    seg = [f"seg{k}_{f}" for k in range(n_segments) for f in STEP_FIELDS]
+    return head + seg + [k for k in METRICS if k not in head]
+
+
+def metric_unit(name: str) -> str:
+    """Unit of a metric key (``seg{k}_<field>`` included)."""
+    if name in METRICS:
+        return METRICS[name][0]
+    if name.startswith("seg") and "_" in name:
+        field = name.split("_", 1)[1]
+        if field in STEP_UNITS:
+            return STEP_UNITS[field]
+    raise KeyError(f"unknown metric {name!r}; known: {list(METRICS)} and seg<k>_<{', '.join(STEP_UNITS)}>")
 
 
 def rmse(traj: Trajectory) -> jax.Array:
@@ -29,53 +85,82 @@ def rmse(traj: Trajectory) -> jax.Array:
     return rmse_arrays(traj.x[..., 0], traj.ref)
 
 
-def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None) -> dict:
-    """All scalar metrics of a run, as a dict of arrays with the trajectory's batch shape.
+def reference_segments(reference, t_final: float) -> tuple[float, ...]:
+    """Start times [s] of the constant pieces of a staircase reference; () for a smooth one."""
+    if not getattr(reference, "piecewise_constant", False):
+        return ()
+    return (0.0,) + tuple(float(t) for t in reference.jump_times(float(t_final)))
+
+
+def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None, *,
+              settling_threshold: float = 0.02) -> dict:
+    """Every metric of ``METRICS`` for each run of a trajectory, as (*batch) arrays.
 
     Args:
         traj: a ``Trajectory``.
-        segment_starts: start times [s] of the constant pieces of the reference for the
+        segment_starts: start times [s] of the constant pieces of the reference, for the
             per-segment step metrics; default: found from ``traj.ref`` (needs concrete
-            values; pass them explicitly under jit).
+            values; pass them explicitly under jit, e.g. ``reference_segments(ref, t_final)``,
+            and ``()`` for a smooth reference).
+        settling_threshold: the settling band of the step metrics, a fraction of each
+            step (MATLAB's SettlingTimeThreshold, default 0.02).
 
     Returns:
-        ``rmse`` [rad]; per segment k: ``seg{k}_rise_time``, ``seg{k}_settling_time``,
-        ``seg{k}_overshoot`` [%], ``seg{k}_peak_time`` [s] (MATLAB ``stepinfo``
-        definitions with yinit = output at the segment start, yfinal = the segment's
-        reference level, times from the segment start); ``mode_switches``; ``gap_entries``;
-        ``energy_drive``, ``energy_antidrive`` [J] (integral of |V i| dt) and their ratio
-        ``energy_ratio_antidrive_to_drive``; ``effort_drive``, ``effort_antidrive`` [V^2 s];
-        ``peak_V_d``, ``peak_V_a`` [V]; ``peak_i_d``, ``peak_i_a`` [A]; ``diverged``.
+        dict keyed by ``metric_names(len(segment_starts))``: ``rmse``, ``max_abs_error``,
+        ``final_abs_error`` [rad]; per segment k ``seg{k}_<field>`` (MATLAB ``stepinfo``
+        definitions with yinit = the output at the segment's first sample, yfinal = the
+        segment's reference level, times from the segment start); ``mode_switches``,
+        ``gap_entries`` (int32), ``time_in_gap`` [s]; peak voltages [V] and currents [A];
+        ``energy_d``/``energy_a`` [J] and ``effort_d``/``effort_a`` [V^2 s]; the flags
+        ``diverged``, ``lost``, ``not_settled``, ``failed``. A diverged run's float
+        metrics are NaN and its counts -1.
     """
     if segment_starts is None:
         segment_starts = segment_starts_from_ref(np.asarray(traj.t), np.asarray(traj.ref))
     starts = tuple(float(s) for s in segment_starts)
-    out = {"rmse": rmse(traj)}
-
-    def per_run(theta1):
-        return segment_stepinfo(traj.t, theta1, traj.ref, starts)
-
     y = traj.x[..., 0]
-    fn = per_run
-    for _ in range(y.ndim - 1):
-        fn = jax.vmap(fn)
-    info = fn(y)
-    for k in range(len(starts)):
-        for field in ("rise_time", "settling_time", "overshoot", "peak_time"):
-            out[f"seg{k}_{field}"] = getattr(info, field)[..., k]
+    err = jnp.abs(y - traj.ref)
+    out = {"rmse": rmse(traj), "max_abs_error": jnp.max(err, axis=-1), "final_abs_error": err[..., -1]}
+
+    if starts:
+        def per_run(theta1):
+            return segment_stepinfo(traj.t, theta1, traj.ref, starts, settling_threshold=settling_threshold)
+
+        fn = per_run
+        for _ in range(y.ndim - 1):
+            fn = jax.vmap(fn)
+        info = fn(y)
+        for k in range(len(starts)):
+            for field in STEP_FIELDS:
+                out[f"seg{k}_{field}"] = getattr(info, field)[..., k]
     mode = traj.mode
+    in_gap = mode == GAP
     out["mode_switches"] = count_switches(mode)
-    out["gap_entries"] = jnp.sum((mode[..., 1:] == 1) & (mode[..., :-1] != 1), axis=-1, dtype=jnp.int32)
-    e_d = control_energy(traj.t, traj.u[..., 0], traj.x[..., 4])
-    e_a = control_energy(traj.t, traj.u[..., 1], traj.x[..., 5])
-    out["energy_drive"] = e_d
-    out["energy_antidrive"] = e_a
-    out["energy_ratio_antidrive_to_drive"] = e_a / e_d
-    out["effort_drive"] = effort(traj.t, traj.u[..., 0])
-    out["effort_antidrive"] = effort(traj.t, traj.u[..., 1])
-    out["peak_V_d"] = jnp.max(jnp.abs(traj.u[..., 0]), axis=-1)
-    out["peak_V_a"] = jnp.max(jnp.abs(traj.u[..., 1]), axis=-1)
-    out["peak_i_d"] = jnp.max(jnp.abs(traj.x[..., 4]), axis=-1)
-    out["peak_i_a"] = jnp.max(jnp.abs(traj.x[..., 5]), axis=-1)
-    out["diverged"] = traj.diverged
-    return out
+    out["gap_entries"] = jnp.sum(in_gap[..., 1:] & ~in_gap[..., :-1], axis=-1, dtype=jnp.int32)
+    out["time_in_gap"] = jnp.sum(jnp.where(in_gap[..., :-1], jnp.diff(traj.t), 0.0), axis=-1)
+    v_d, v_a, i_d, i_a = traj.u[..., 0], traj.u[..., 1], traj.x[..., 4], traj.x[..., 5]
+    out["peak_V_d"] = jnp.max(jnp.abs(v_d), axis=-1)
+    out["peak_V_a"] = jnp.max(jnp.abs(v_a), axis=-1)
+    out["peak_i_d"] = jnp.max(jnp.abs(i_d), axis=-1)
+    out["peak_i_a"] = jnp.max(jnp.abs(i_a), axis=-1)
+    out["energy_d"] = control_energy(traj.t, v_d, i_d)
+    out["energy_a"] = control_energy(traj.t, v_a, i_a)
+    out["effort_d"] = effort(traj.t, v_d)
+    out["effort_a"] = effort(traj.t, v_a)
+    return _with_flags(out, traj.diverged, starts)
+
+
+def _with_flags(out: dict, diverged, starts) -> dict:
+    """Mask a diverged run's metrics (floats NaN, counts -1) and add the failure flags."""
+    for k, v in out.items():
+        out[k] = jnp.where(diverged, jnp.asarray(jnp.nan if v.dtype.kind == "f" else -1, v.dtype), v)
+    lost = ~diverged & (out["max_abs_error"] > FAILURE_ERROR)
+    if starts:  # outside the settling band of the last reference segment at t_final
+        unsettled = jnp.isnan(out[f"seg{len(starts) - 1}_settling_time"])
+    else:
+        unsettled = jnp.zeros_like(diverged)
+    out["diverged"] = diverged
+    out["lost"] = lost
+    out["not_settled"] = ~diverged & ~lost & unsettled
+    out["failed"] = diverged | lost | unsettled
+    return {k: out[k] for k in metric_names(len(starts))}

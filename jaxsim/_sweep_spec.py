@@ -38,10 +38,8 @@ from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
-from ._params import _NONNEGATIVE, _POSITIVE, PARAM_FIELDS, Gains, Params
+from ._params import _NONNEGATIVE, _POSITIVE, GAIN_FIELDS, PARAM_FIELDS, Gains, Params
 
-GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k in range(3)) + ("N",)
-"""Atomic gain fields: per-mode gains (mode 0 positive contact, 1 gap, 2 negative contact) and N."""
 
 FIELDS: tuple[str, ...] = PARAM_FIELDS + GAIN_FIELDS
 """Every field a sweep may vary."""
@@ -594,7 +592,7 @@ def make_reference(ref: Mapping[str, Any], dtype: Any = None):
     if dtype is np.float64:
         with _host64():
             return make_reference(ref, dtype="float64")
-    from . import _references as R
+    from . import _signals as R
 
     args = {k: v for k, v in dict(ref).items() if k != "kind"}
     make = {"paper": R.paper_reference, "step": R.step, "steps": R.steps, "square_wave": R.square_wave,
@@ -797,3 +795,28 @@ def load_toml(path: str) -> Sweep:
         except tomllib.TOMLDecodeError as err:
             raise ValueError(f"{path}: invalid TOML: {err}") from None
     return from_toml_dict(doc)
+
+
+# --------------------------------------------------------------------------------------
+# Segments and chunk plan
+# --------------------------------------------------------------------------------------
+
+
+def segment_starts(spec: Sweep) -> tuple[float, ...]:
+    """Start times [s] of the constant pieces of the sweep's reference (() if not a staircase)."""
+    from ._summary import reference_segments
+
+    return reference_segments(make_reference(spec.reference, dtype=np.float64), spec.t_final)
+
+
+
+def chunk_plan(spec: Sweep, chunk_size: int) -> list[tuple[int, int]]:
+    """``[(start, stop), ...]`` sample ranges; no chunk straddles two controllers."""
+    per_c = spec.n_points * spec.n_draws
+    plan = []
+    for c in range(len(spec.controllers)):
+        lo, hi = c * per_c, (c + 1) * per_c
+        plan.extend((s, min(s + chunk_size, hi)) for s in range(lo, hi, chunk_size))
+    return plan
+
+

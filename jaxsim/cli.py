@@ -2,9 +2,10 @@
 
 Commands:
     simulate    one closed-loop run on the default preset: prints metrics, writes a plot
-    reproduce   the paper reproduction study (Tables 1, 2, 5 and Figures 6-10 analogues)
     sweep       a Monte Carlo / grid sweep from a TOML definition
-    tune        gradient-based gain tuning with optax
+    tune        tune the PID gains by gradient descent over a batch of backlash sizes
+
+The paper reproduction and the other studies are scripts in ``studies/``.
 
 Each command lives in its own module and is imported only when called, so ``jaxsim -h``
 is instant.
@@ -19,9 +20,8 @@ import sys
 # command -> (module, one-line help). Each module has ``add_arguments(parser)`` and ``run(args)``.
 COMMANDS = {
     "simulate": ("jaxsim._cli_simulate", "one closed-loop run on the default preset (metrics + plot)"),
-    "reproduce": ("jaxsim.reproduce", "reproduce the paper's tables and figures on the default preset"),
-    "sweep": ("jaxsim.sweep", "run a sweep defined in a TOML file"),
-    "tune": ("jaxsim.tuning", "tune the PID gains by gradient descent"),
+    "sweep": ("jaxsim._cli_sweep", "run a sweep defined in a TOML file"),
+    "tune": ("jaxsim._cli_tune", "tune the PID gains by gradient descent (optax) over a batch of plants"),
 }
 
 

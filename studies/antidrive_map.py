@@ -23,8 +23,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
@@ -75,7 +73,7 @@ def main(argv=None) -> int:
     for row, (name, (field, ylabel, _)) in enumerate(MAPS.items()):
         spec = sw.load_toml(str(ROOT / "studies" / "configs" / f"{name}.toml"))
         res = sw.run_sweep(spec, str(args.out / name))
-        keep = ["controller", "B", field, "rmse", "seg1_settling_time", "gap_entries", "peak_v_a", "energy_a",
+        keep = ["controller", "B", field, "rmse", "seg1_settling_time", "gap_entries", "peak_V_a", "energy_a",
                 "diverged", "lost", "not_settled", "failed"]
         res_cols = {k: res[k] for k in keep}
         sw.SweepResult(res_cols, {}).to_csv(str(args.results / f"{name}.csv"))

@@ -19,8 +19,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
@@ -90,13 +88,13 @@ def main(argv=None) -> int:
     plt.close(fig)
 
     keep = ["controller", "B", "rmse", "seg0_settling_time", "seg1_settling_time", "seg1_overshoot", "gap_entries",
-            "time_in_gap", "switches", "peak_v_a", "energy_d", "energy_a", "failed"]
+            "time_in_gap", "mode_switches", "peak_V_a", "energy_d", "energy_a", "failed"]
     write_csv(args.results / "backlash.csv", {k: res[k] for k in keep})
 
     coarse, fine = dt_check(args.out)
     cols = {"controller": coarse["controller"], "B": coarse["B"], "V_max": coarse["V_max_d"],
             "K1d": coarse["K1d"]}
-    for key in ("rmse", "seg1_settling_time", "gap_entries", "switches", "energy_a"):
+    for key in ("rmse", "seg1_settling_time", "gap_entries", "mode_switches", "energy_a"):
         cols[f"{key}_dt1ms"] = coarse[key]
         cols[f"{key}_dt0.5ms"] = fine[key]
     write_csv(args.results / "dt_check.csv", cols)

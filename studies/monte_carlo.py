@@ -23,8 +23,6 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 import jax  # noqa: E402
 
@@ -33,7 +31,6 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from jaxsim import sweep as sw  # noqa: E402
-from jaxsim._sweep_spec import base_values  # noqa: E402
 
 LABELS = {"switched": "switched drive / anti-drive", "drive_only": "drive only"}
 
@@ -56,7 +53,7 @@ def main(argv=None) -> int:
     if args.n:
         spec = dataclasses.replace(spec, n=args.n, name=f"monte_carlo_n{args.n}")
     res = sw.run_sweep(spec, str(args.out / spec.name))
-    base = base_values(spec)
+    base = sw.base_values(spec)
     fields = [f for f in sw.PHYSICAL_FIELDS if f in res]
     m = {c: res.where(controller=c) for c in spec.controllers}
     stats = {c: sw.risk_summary(res, "rmse", m[c]) for c in spec.controllers}

@@ -3,9 +3,9 @@
 The timings themselves are not tested (they depend on the machine). What is tested: the
 alternatives the benchmarks compare against integrate the same model as jaxsim (the
 numba loop and diffrax's RK4 to round-off, the plain solve_ivp loop to its tolerance
-against the event-located scipy reference), the proposed core changes leave the
-trajectories unchanged, the peak-flops arithmetic, and that each script completes with
-tiny sizes and writes its results.
+against the event-located scipy reference), the mode-selection variants give the same
+trajectories, the peak-flops arithmetic, and that each script completes with tiny sizes
+and writes its results. pytest puts ``benchmarks/`` on the module path (pyproject.toml).
 """
 
 from __future__ import annotations
@@ -14,20 +14,12 @@ import contextlib
 import importlib
 import io
 import json
-import sys
-from pathlib import Path
 
-import jax.numpy as jnp
+import _common as C
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
-if str(BENCH) not in sys.path:
-    sys.path.insert(0, str(BENCH))
-
-import _common as C  # noqa: E402
-
-from jaxsim._simulate import simulate  # noqa: E402
+from jaxsim import simulate
 
 
 def test_numba_loop_matches_simulate_to_round_off():
@@ -60,22 +52,6 @@ def test_plain_solve_ivp_loop_matches_event_located_reference():
     assert np.max(np.abs(ref)) > 1e-2  # the run moved
 
 
-def test_proposed_core_gives_the_same_trajectories():
-    import _proposed_core
-
-    assert _proposed_core.core_state() in ("original", "applied")
-    jo, jp = _proposed_core.load("original"), _proposed_core.load("proposed")
-    params, gains = C.default_scenario(3, "float64")
-    a = jo.simulate(jo.Params.default(), jo.Gains(kp=gains.kp, ki=gains.ki, kd=gains.kd, N=gains.N), t_final=0.3)
-    b = jp.simulate(jp.Params.default(), jp.Gains(kp=gains.kp, ki=gains.ki, kd=gains.kd, N=gains.N), t_final=0.3)
-    assert np.array_equal(np.asarray(a.mode), np.asarray(b.mode))
-    assert np.max(np.abs(np.asarray(a.x)[..., 0] - np.asarray(b.x)[..., 0])) < 1e-13
-    diff = _proposed_core.write_diff()
-    added = [line for line in diff.splitlines() if line.startswith("+") and not line.startswith("+++")]
-    assert diff.count("+++ b/jaxsim/") == 5
-    assert not any("jnp.select(" in line or "searchsorted(" in line for line in added)
-
-
 def test_peak_flops_factors():
     assert C.simd_lanes(64, {"avx512f", "avx2"})[0] == 8
     assert C.simd_lanes(32, {"avx2"})[0] == 8
@@ -95,7 +71,7 @@ def test_hand_flop_count():
 
 
 SCRIPTS = ["bench_compile", "bench_throughput", "bench_numba", "bench_diffrax", "bench_work_precision",
-           "bench_gradient", "bench_roofline", "bench_proposed", "bench_parallel"]
+           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select"]
 
 
 @pytest.fixture(scope="module")
@@ -120,9 +96,8 @@ def test_script_smoke(name, out_dir):
         assert (out_dir / "work_precision.png").stat().st_size > 1000
     if name == "bench_parallel":  # sharded / chunked runs give the plain run's RMSEs
         assert all(r["max_abs_rmse_difference_to_plain"] < 1e-12 for r in payload["rows"])
-    if name == "bench_proposed":
-        assert all(r["max_abs_theta1_difference_rad"] < 1e-13 for r in payload["rows"])
-        assert (out_dir / "proposed_core.diff").read_text().startswith("--- a/jaxsim/")
+    if name == "bench_mode_select":  # every variant ran (each asserts bit-identical results)
+        assert {r["variant"] for r in payload["rows"]} == {"where", "select_n", "select"}
     times = [r.get("run_s") for r in payload.get("rows", []) if r.get("run_s") is not None]
     assert all(t > 0 for t in times)
 

@@ -13,14 +13,14 @@ import pytest
 from jaxsim._linearize import linearize, mode_plant, pid_freqresp, siso_freqresp, tf2ss, freqresp
 from jaxsim._params import Gains, Params
 from jaxsim._pidtune import (
-    PIDGains,
+    PID,
     closed_loop_matrix,
     closed_loop_poles,
     loop_margins,
     pid2z_gains,
     pidf_objective,
     pidtune,
-    tune_modes,
+    pidtune_modes,
 )
 from jaxsim._plant import plant_rhs
 
@@ -30,7 +30,7 @@ def params():
     return Params.default(dtype=jnp.float64)
 
 
-def _ctrl_loop(sys, g: PIDGains):
+def _ctrl_loop(sys, g: PID):
     """python-control's L = C P for the same plant and PID (independent construction)."""
     p = control.ss(np.asarray(sys.A), np.asarray(sys.B), np.asarray(sys.C), np.asarray(sys.D))
     s = control.tf("s")
@@ -131,7 +131,7 @@ def test_gap_plant_reproduces_table1_mode1(params):
 
 def test_default_gains_are_pidtune_output(params):
     """Provenance of Gains.default(): PID2Z with N = 100, 60 deg at 8.36 / 23.4867 / 8.36 rad/s."""
-    gains, infos = tune_modes(params, (8.36, 23.4867, 8.36), (60.0, 60.0, 60.0), form="PID2Z", N=100.0)
+    gains, infos = pidtune_modes(params, (8.36, 23.4867, 8.36), (60.0, 60.0, 60.0), form="PID2Z", N=100.0)
     ref = Gains.default(dtype=jnp.float64)
     for k in ("kp", "ki", "kd", "N"):
         np.testing.assert_allclose(np.asarray(getattr(gains, k)), np.asarray(getattr(ref, k)), rtol=1e-4)

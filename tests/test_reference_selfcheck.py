@@ -1,4 +1,4 @@
-"""Self-consistency checks of the scipy reference integrator (jaxsim.reference) alone.
+"""Self-consistency checks of the scipy reference integrator (jaxsim.scipy_sim) alone.
 
 Cross-checks against the JAX simulator live elsewhere. Every horizon here is short; the
 whole file runs in well under a minute on one CPU core.
@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from jaxsim._params import _PARAM_TABLE
-from jaxsim.reference import (
+from jaxsim.scipy_sim import (
     ZenoError,
     closed_loop_rhs,
     contact_mode_np,
     energy,
-    simulate_reference,
+    simulate_scipy,
 )
 
 # The documented preset, as exact Python floats (Params.default() may hold float32).
@@ -47,18 +47,18 @@ def _r3_r4(x):
 
 def test_rejects_bad_options():
     with pytest.raises(ValueError, match="controller"):
-        simulate_reference(PRESET, GAINS, 1.0, t_final=0.1, controller="pd")
+        simulate_scipy(PRESET, GAINS, 1.0, t_final=0.1, controller="pd")
     with pytest.raises(ValueError, match="contact_law"):
-        simulate_reference(PRESET, GAINS, 1.0, t_final=0.1, contact_law="hertz")
+        simulate_scipy(PRESET, GAINS, 1.0, t_final=0.1, contact_law="hertz")
     for bad in (0.0, -1.0, np.nan):
         with pytest.raises(ValueError, match="t_final"):
-            simulate_reference(PRESET, GAINS, 1.0, t_final=bad)
+            simulate_scipy(PRESET, GAINS, 1.0, t_final=bad)
     with pytest.raises(ValueError, match="controller_period"):
-        simulate_reference(PRESET, GAINS, 1.0, t_final=0.1, controller_period=0.0)
+        simulate_scipy(PRESET, GAINS, 1.0, t_final=0.1, controller_period=0.0)
     with pytest.raises(ValueError, match="i_a"):
-        simulate_reference(PRESET, GAINS, 1.0, t_final=0.1, controller="drive_only", x0=[0, 0, 0, 0, 0, 1.0])
+        simulate_scipy(PRESET, GAINS, 1.0, t_final=0.1, controller="drive_only", x0=[0, 0, 0, 0, 0, 1.0])
     with pytest.raises(ValueError, match="lacks"):
-        simulate_reference({"g": 9.81}, GAINS, 1.0, t_final=0.1)
+        simulate_scipy({"g": 9.81}, GAINS, 1.0, t_final=0.1)
 
 
 def test_contact_mode_boundaries():
@@ -104,7 +104,7 @@ def test_field_power_balance(contact_law):
 @pytest.mark.parametrize("contact_law", ["linear", "no_pull"])
 @pytest.mark.parametrize("start", sorted(STARTS))
 def test_energy_never_increases_with_damping(start, contact_law):
-    res = simulate_reference(UNLIMITED, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS[start], contact_law=contact_law)
+    res = simulate_scipy(UNLIMITED, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS[start], contact_law=contact_law)
     assert res.n_events > 0  # the mesh opens and closes: the events are exercised
     np.testing.assert_array_equal(res.u, 0.0)
     E = energy(UNLIMITED, res.x)
@@ -114,7 +114,7 @@ def test_energy_never_increases_with_damping(start, contact_law):
 
 @pytest.mark.parametrize("start", sorted(STARTS))
 def test_energy_conserved_without_losses(start):
-    res = simulate_reference(LOSSLESS, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS[start], rtol=1e-11, atol=1e-13)
+    res = simulate_scipy(LOSSLESS, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS[start], rtol=1e-11, atol=1e-13)
     assert res.n_events > 0
     E = energy(LOSSLESS, res.x)
     assert np.abs(E / E[0] - 1.0).max() < 1e-8
@@ -123,8 +123,8 @@ def test_energy_conserved_without_losses(start):
 def test_tolerance_convergence():
     """rtol 1e-8 and 1e-11 agree on a 2 s run of the saturated closed loop."""
     kw = dict(t_final=2.0, t_eval=np.linspace(0.0, 2.0, 401))
-    a = simulate_reference(PRESET, GAINS, 1.0, rtol=1e-8, atol=1e-10, **kw)
-    b = simulate_reference(PRESET, GAINS, 1.0, rtol=1e-11, atol=1e-13, **kw)
+    a = simulate_scipy(PRESET, GAINS, 1.0, rtol=1e-8, atol=1e-10, **kw)
+    b = simulate_scipy(PRESET, GAINS, 1.0, rtol=1e-11, atol=1e-13, **kw)
     assert a.n_events == b.n_events >= 4
     np.testing.assert_array_equal(a.switch_modes, b.switch_modes)
     np.testing.assert_allclose(a.switch_times, b.switch_times, atol=1e-7)
@@ -139,10 +139,10 @@ def test_tolerance_convergence():
 
 def test_modes_through_the_reversal():
     """Gap entries and exits are located, in the order 0 <-> 1 <-> 2, on the boundaries."""
-    from jaxsim._references import paper_reference
+    from jaxsim._signals import paper_reference
 
     t_eval = np.arange(0, 11501) * 1e-3
-    res = simulate_reference(PRESET, GAINS, paper_reference(), t_final=11.5, t_eval=t_eval)
+    res = simulate_scipy(PRESET, GAINS, paper_reference(), t_final=11.5, t_eval=t_eval)
     after = res.switch_times > 10.0
     assert (res.switch_modes[after] == 1).sum() >= 2  # gap entries after the reversal
     assert (res.switch_modes[after] != 1).sum() >= 2  # and exits
@@ -168,16 +168,16 @@ def test_modes_through_the_reversal():
 
 
 def test_reference_object_and_callable_agree():
-    from jaxsim._references import steps
+    from jaxsim._signals import steps
 
-    obj = simulate_reference(PRESET, GAINS, steps([0.0, 0.3], [1.0, 0.0]), t_final=0.6)
-    fun = simulate_reference(PRESET, GAINS, lambda t: 1.0 if t < 0.3 else 0.0, jumps=[0.3], t_final=0.6)
+    obj = simulate_scipy(PRESET, GAINS, steps([0.0, 0.3], [1.0, 0.0]), t_final=0.6)
+    fun = simulate_scipy(PRESET, GAINS, lambda t: 1.0 if t < 0.3 else 0.0, jumps=[0.3], t_final=0.6)
     np.testing.assert_allclose(obj.x, fun.x, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(obj.mode, fun.mode)
 
 
 def test_drive_only_keeps_anti_drive_current_zero():
-    res = simulate_reference(PRESET, GAINS, 1.0, t_final=1.0, controller="drive_only")
+    res = simulate_scipy(PRESET, GAINS, 1.0, t_final=1.0, controller="drive_only")
     np.testing.assert_array_equal(res.x[:, 5], 0.0)
     np.testing.assert_array_equal(res.u[:, 1], 0.0)
     assert 1 in res.switch_modes  # the gap is still crossed
@@ -186,7 +186,7 @@ def test_drive_only_keeps_anti_drive_current_zero():
 
 
 def test_saturation_and_clamp():
-    res = simulate_reference(PRESET, GAINS, 1.0, t_final=0.5)
+    res = simulate_scipy(PRESET, GAINS, 1.0, t_final=0.5)
     assert np.abs(res.u[:, 0]).max() <= PRESET["V_max_d"]
     assert np.abs(res.u[:, 1]).max() <= PRESET["V_max_a"]
     assert res.u[0, 0] == PRESET["V_max_d"]  # a 1 rad step saturates the drive at once
@@ -198,7 +198,7 @@ def test_saturation_and_clamp():
 def test_sliding_clamp_matches_a_fine_fixed_step_solution():
     """Where the clamping law chatters, the Filippov slide is what fixed steps converge to."""
     P = dict(PRESET, V_max_d=8.0, V_max_a=8.0)
-    res = simulate_reference(P, GAINS, 1.0, t_final=7.0, t_eval=np.arange(0, 7001) * 1e-3)
+    res = simulate_scipy(P, GAINS, 1.0, t_final=7.0, t_eval=np.arange(0, 7001) * 1e-3)
     slides = [e for e in res.event_log if e[4] == "slide"]
     assert slides and 6.0 < slides[0][0] < 6.5
     # Fixed-step RK4 of the field with saturation and clamp read from the state (and the
@@ -229,7 +229,7 @@ def test_sliding_clamp_matches_a_fine_fixed_step_solution():
 def test_sampled_controller_zero_order_hold():
     Ts = 1e-3
     t_eval = np.arange(0, 201) * (Ts / 4)  # 4 outputs per sample over 50 ms
-    res = simulate_reference(PRESET, GAINS, 1.0, t_final=0.05, t_eval=t_eval, controller_period=Ts)
+    res = simulate_scipy(PRESET, GAINS, 1.0, t_final=0.05, t_eval=t_eval, controller_period=Ts)
     at = np.arange(0, 201, 4)  # the sample instants
     for k in range(len(at) - 1):
         sl = slice(at[k], at[k + 1])
@@ -254,14 +254,14 @@ def test_sampled_controller_zero_order_hold():
 
 def test_sampled_controller_approaches_continuous():
     kw = dict(t_final=0.2, t_eval=np.arange(0, 201) * 1e-3)
-    cont = simulate_reference(PRESET, GAINS, 1.0, **kw)
+    cont = simulate_scipy(PRESET, GAINS, 1.0, **kw)
     errs = []
     for Ts in (1e-3, 2e-4):
-        s = simulate_reference(PRESET, GAINS, 1.0, controller_period=Ts, **kw)
+        s = simulate_scipy(PRESET, GAINS, 1.0, controller_period=Ts, **kw)
         errs.append(np.abs(s.x[:, 0] - cont.x[:, 0]).max())
     assert errs[1] < errs[0] / 3  # first order in Ts
 
 
 def test_zeno_guard():
     with pytest.raises(ZenoError):
-        simulate_reference(UNLIMITED, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS["loaded"], zeno_count=5, zeno_window=1.0)
+        simulate_scipy(UNLIMITED, ZERO_GAINS, 0.0, t_final=0.5, x0=STARTS["loaded"], zeno_count=5, zeno_window=1.0)

@@ -1,18 +1,21 @@
-"""The reproduction study (``jaxsim reproduce``): it runs through the CLI, writes its tables
-and figures, and its Table 5 numbers agree with python-control's step_info."""
+"""The reproduction study (``python studies/reproduce_paper.py``, the README's main command):
+it runs as a script, writes its tables and figures, and its Table 5 numbers agree with
+python-control's step_info."""
 
 import csv
 import os
+import subprocess
+import sys
 
 import control
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ROOT, load_study
 
-from jaxsim import cli
-from jaxsim._metrics import segment_stepinfo
-from jaxsim._params import Gains, Params
-from jaxsim.reproduce import energies, markdown_table, segment_metrics, simulate_both
+from jaxsim import Gains, Params, segment_stepinfo
+
+STUDY = load_study("reproduce_paper")
 
 FIGURES = ("fig6_mode_selection.png", "fig7_drive_effort.png", "fig8_antidrive_effort.png",
            "fig9_tracking_switched.png", "fig10_tracking_drive_only.png")
@@ -21,15 +24,16 @@ FIGURES = ("fig6_mode_selection.png", "fig7_drive_effort.png", "fig8_antidrive_e
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    rc = cli.main(["reproduce", "--out", str(out), "--quiet"])
-    assert rc == 0
+    proc = subprocess.run([sys.executable, str(ROOT / "studies" / "reproduce_paper.py"), "--out", str(out), "--quiet"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return out
 
 
 @pytest.fixture(scope="module")
 def runs():
     params = Params.default(dtype=jnp.float64)
-    return simulate_both(params, Gains.default(dtype=jnp.float64), 20.0, 1e-3, 10.0)
+    return STUDY.simulate_both(params, Gains.default(dtype=jnp.float64), 20.0, 1e-3, 10.0)
 
 
 def _read_csv(path):
@@ -71,8 +75,8 @@ def test_table5_matches_segment_metrics_and_rmse(study, runs):
     rows = _read_csv(os.path.join(study, "table5_metrics.csv"))
     header, rows = rows[0], rows[1:]
     assert header[3].startswith("drive / anti-drive") and header[4] == "drive only"
-    sw = segment_metrics(runs["switched"], 10.0)
-    do = segment_metrics(runs["drive_only"], 10.0)
+    sw = STUDY.segment_metrics(runs["switched"])
+    do = STUDY.segment_metrics(runs["drive_only"])
     names = {"peak time [s]": "peak_time", "overshoot [%]": "overshoot", "settling time [s]": "settling_time"}
     seen = 0
     for row in rows:
@@ -96,7 +100,7 @@ def test_segment_metrics_agree_with_python_control(runs):
     a 0 -> 1 step (python-control has no yinit): overshoot exactly, times within samples."""
     for name in ("switched", "drive_only"):
         r = runs[name]
-        mine = segment_metrics(r, 10.0)
+        mine = STUDY.segment_metrics(r)  # jaxsim.summarize's seg0_* and seg1_*
         t, y = r["t"], r["x"][:, 0]
         k = int(np.searchsorted(t, 10.0 - 1e-9))
         for s, (lo, hi, yfinal) in enumerate(((0, k, 1.0), (k, t.size, 0.0))):
@@ -117,17 +121,19 @@ def test_segment_metrics_agree_with_python_control(runs):
 
 def test_energies_independent_trapezoid(runs):
     r = runs["switched"]
-    e = energies(r)
+    e = r["metrics"]
     t = r["t"]
     p_d = np.abs(r["u"][:, 0] * r["x"][:, 4])
     p_a = np.abs(r["u"][:, 1] * r["x"][:, 5])
     trap = lambda f: float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(t)))
-    assert e["E_d"] == pytest.approx(trap(p_d), rel=1e-10)
-    assert e["E_a"] == pytest.approx(trap(p_a), rel=1e-10)
-    assert e["E_a"] > 0 and energies(runs["drive_only"])["E_a"] == 0.0
+    assert e["energy_d"] == pytest.approx(trap(p_d), rel=1e-10)
+    assert e["energy_a"] == pytest.approx(trap(p_a), rel=1e-10)
+    assert e["energy_a"] > 0 and runs["drive_only"]["metrics"]["energy_a"] == 0.0
 
 
 def test_markdown_table_escapes_pipes():
+    from _report import markdown_table
+
     md = markdown_table(["a", "b"], [["|x|", 1.23456789]])
     assert md.splitlines()[2] == "| \\|x\\| | 1.23457 |"
 
@@ -136,10 +142,8 @@ def test_printed_equations_create_energy():
     """The paper's printed mesh-torque sign makes the mesh mode grow at
     s = (Cbar a + sqrt((Cbar a)^2 + 4 Kbar a)) / 2, a = n/(m l^2 + J_B) + 1/(n J_p)
     (the r3 subsystem on its own), and the passive energy grows; the corrected model's decays."""
-    from jaxsim.reproduce import printed_model_check
-
     p = Params.default(dtype=jnp.float64)
-    out = printed_model_check(p)
+    out = STUDY.printed_model_check(p)
     a = float(p.n / (p.m * p.l ** 2 + p.J_B) + 1 / (p.n * p.J_p))
     ca, ka = float(p.Cbar) * a, float(p.Kbar) * a
     s = 0.5 * (ca + np.sqrt(ca ** 2 + 4 * ka))

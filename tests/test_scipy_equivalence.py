@@ -1,4 +1,4 @@
-"""jaxsim.simulate (fixed-step RK4, float64) against jaxsim.reference (scipy solve_ivp,
+"""jaxsim.simulate (fixed-step RK4, float64) against jaxsim.scipy_sim (scipy solve_ivp,
 LSODA at rtol 1e-10 / atol 1e-12, every mode, saturation and clamp switch located as an
 event), on the paper's 20 s reference.
 
@@ -17,7 +17,7 @@ import pytest
 
 import jaxsim
 from jaxsim import Gains, Params, simulate
-from jaxsim.reference import simulate_reference
+from jaxsim.scipy_sim import simulate_scipy
 
 G = Gains.default()
 
@@ -48,7 +48,7 @@ def _deviation(params, law, controller, ref, dt):
 @pytest.mark.parametrize("case,controller", RUNS)
 def test_matches_scipy_reference_and_converges(case, controller):
     params, law = CASES[case]
-    ref = simulate_reference(params, G, jaxsim.paper_reference(), t_final=20.0, controller=controller,
+    ref = simulate_scipy(params, G, jaxsim.paper_reference(), t_final=20.0, controller=controller,
                              contact_law=law)
     rmse_ref = np.sqrt(np.mean((ref.x[:, 0] - ref.ref) ** 2))
     assert ref.n_events > 0
@@ -64,7 +64,7 @@ def test_same_reference_signal_and_switch_count_order():
     # Same sample grid, same reference values, and the same order of magnitude of contact
     # switches on the default run (both see the ~47 gap entries/exits of the reversal).
     params = Params.default()
-    ref = simulate_reference(params, G, jaxsim.paper_reference(), t_final=12.0)
+    ref = simulate_scipy(params, G, jaxsim.paper_reference(), t_final=12.0)
     traj = simulate(params, G, t_final=12.0)
     np.testing.assert_array_equal(np.asarray(traj.ref), ref.ref)
     n_jax = int(jaxsim.count_switches(traj.mode))

@@ -20,11 +20,9 @@ import jax
 import numpy as np
 import pytest
 
+import jaxsim
+from jaxsim import Gains, Params, paper_reference, simulate, stepinfo
 from jaxsim import sweep as sw
-from jaxsim._metrics import stepinfo
-from jaxsim._params import Gains, Params
-from jaxsim._references import paper_reference
-from jaxsim._simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -223,13 +221,13 @@ def test_metrics_match_trajectory_functions(plain):
         close = lambda a, b, tol=1e-9: np.testing.assert_allclose(a, b, rtol=tol, atol=1e-12)
         close(res["rmse"][i], np.sqrt(np.mean((y - ref) ** 2)))
         close(res["max_abs_error"][i], np.max(np.abs(y - ref)))
-        close(res["peak_v_d"][i], np.max(np.abs(u[:, 0])))
+        close(res["peak_V_d"][i], np.max(np.abs(u[:, 0])))
         close(res["peak_i_a"][i], np.max(np.abs(x[:, 5])))
         close(res["energy_d"][i], np.trapezoid(np.abs(u[:, 0] * x[:, 4]), t))
         close(res["energy_a"][i], np.trapezoid(np.abs(u[:, 1] * x[:, 5]), t))
         close(res["effort_d"][i], np.trapezoid(u[:, 0] ** 2, t))
         close(res["effort_a"][i], np.trapezoid(u[:, 1] ** 2, t))
-        assert res["switches"][i] == np.sum(mode[1:] != mode[:-1])
+        assert res["mode_switches"][i] == np.sum(mode[1:] != mode[:-1])
         gap = mode == 1
         assert res["gap_entries"][i] == int(np.sum(gap[1:] & ~gap[:-1]))
         close(res["time_in_gap"][i], 1e-3 * np.sum(gap[:-1]))
@@ -237,14 +235,14 @@ def test_metrics_match_trajectory_functions(plain):
         for k, (lo, hi) in enumerate([(0.0, 1.0), (1.0, 3.0)]):
             sel = (t >= lo - 1e-12) & (t < hi - 1e-12)
             si = jax.jit(stepinfo)(t[sel] - lo, y[sel], yinit=y[sel][0], yfinal=ref[sel][-1])
-            for name in sw.STEP_FIELDS:
+            for name in jaxsim.STEP_FIELDS:
                 a, b = res[f"seg{k}_{name}"][i], float(getattr(si, name))
                 assert (math.isnan(a) and math.isnan(b)) or abs(a - b) <= 1e-9 * max(1.0, abs(b)), (k, name, a, b)
         assert np.isfinite(res["seg0_rise_time"][i]) and np.isfinite(res["seg1_overshoot"][i])
     # The anti-drive acts only in the gap of the switched runs: never without backlash.
     sw_b = res.where(controller="switched") & (res["B"] > 0)
-    assert np.all(res["peak_v_a"][sw_b] > 0) and np.all(res["energy_a"][sw_b] > 0)
-    assert np.all(res["peak_v_a"][~sw_b] == 0)
+    assert np.all(res["peak_V_a"][sw_b] > 0) and np.all(res["energy_a"][sw_b] > 0)
+    assert np.all(res["peak_V_a"][~sw_b] == 0)
     # Drive-only leaves the anti-drive open-circuit; switched, it is shorted at V_a = 0
     # outside the gap, so its back-EMF drives a (small) current.
     assert np.all(res["peak_i_a"][res.where(controller="drive_only")] == 0)
@@ -268,7 +266,7 @@ def test_diverged_samples_flagged_counted_never_dropped():
     np.testing.assert_array_equal(res["diverged"], [False, True, False, True, False])
     assert res.n_diverged() == 2
     assert np.isnan(res["rmse"][[1, 3]]).all() and np.isfinite(res["rmse"][[0, 2, 4]]).all()
-    assert (res["switches"][[1, 3]] == -1).all()
+    assert (res["mode_switches"][[1, 3]] == -1).all()
     assert res["failed"][[1, 3]].all() and not res["lost"][[1, 3]].any()  # causes are exclusive
     s = sw.risk_summary(res)
     assert s["n"] == 5 and s["n_diverged"] == 2 and s["n_failed"] >= 2
@@ -276,8 +274,8 @@ def test_diverged_samples_flagged_counted_never_dropped():
 
 def test_cvar_and_wilson_against_references():
     x = np.random.default_rng(0).lognormal(size=1000)
-    assert sw.cvar(x, 0.95) == pytest.approx(np.mean(np.sort(x)[-50:]), rel=1e-12)
-    assert sw.cvar(x[:999], 0.95) >= np.quantile(x[:999], 0.95)
+    assert jaxsim.cvar(x, 0.95) == pytest.approx(np.mean(np.sort(x)[-50:]), rel=1e-12)
+    assert jaxsim.cvar(x[:999], 0.95) >= np.quantile(x[:999], 0.95)
     stats = pytest.importorskip("scipy.stats")
     ci = stats.binomtest(7, 200).proportion_ci(method="wilson")
     assert sw.wilson_interval(7, 200) == pytest.approx((ci.low, ci.high), rel=1e-9)
@@ -396,7 +394,9 @@ def test_progress_line_reports_rate_and_eta():
     import io
 
     buf = io.StringIO()
-    bar = sw.Progress(100, done=20, stream=buf, min_interval=0.0)
+    from jaxsim._progress import Progress
+
+    bar = Progress(100, done=20, stream=buf, min_interval=0.0)
     bar.t0 -= 2.0  # 2 s elapsed
     bar.update(40)
     line = buf.getvalue()

@@ -3,7 +3,7 @@
 float64 (conftest). Independent references: numpy re-computations of every loss term and
 of the CVaR (Rockafellar-Uryasev's minimisation form, by brute force), central finite
 differences of the closed-loop loss, forward mode against reverse mode, and the
-event-located scipy integrator ``jaxsim.reference`` for gradients across switches.
+event-located scipy integrator ``jaxsim.scipy_sim`` for gradients across switches.
 """
 
 import dataclasses
@@ -15,9 +15,7 @@ import optax
 import pytest
 
 import jaxsim
-from jaxsim import tuning
-from jaxsim._params import Gains, Params
-from jaxsim._simulate import Trajectory, simulate
+from jaxsim import Gains, Params, Trajectory, simulate, tuning
 
 P = Params.default()
 G = Gains.default()
@@ -55,21 +53,21 @@ def test_gain_mask_parsing():
 
 
 def test_gain_map_roundtrip_sign_and_projection():
-    gmap = tuning._make_gain_map(G, "drive", "log")
+    gmap = tuning.make_gain_map(G, "drive", "log")
     assert gmap.size == 6 and gmap.names == ("kp0", "kp2", "ki0", "ki2", "kd0", "kd2")
     theta = jnp.asarray([0.3, -0.2, 1.0, -40.0, 0.0, 2.0])
     g = gmap.to_gains(theta)
     np.testing.assert_allclose(g.kp, [G.kp[0] * np.exp(0.3), G.kp[1], G.kp[2] * np.exp(-0.2)], rtol=1e-14)
     assert float(g.ki[2]) > 0  # exp(-40) keeps the sign however far theta goes
     np.testing.assert_allclose(gmap.from_gains(g), theta, rtol=1e-12, atol=1e-12)
-    rel = tuning._make_gain_map(G, "all", "relative")
+    rel = tuning.make_gain_map(G, "all", "relative")
     th = rel.project(jnp.full((9,), -3.0))
     g = rel.to_gains(th)
     assert np.all(np.asarray(jnp.stack([g.kp, g.ki, g.kd])) == 0.0)  # projected onto gain >= 0
     zero_kd = Gains(kp=G.kp, ki=G.ki, kd=jnp.zeros(3))
     with pytest.raises(ValueError, match="log parameterization needs free gains > 0"):
-        tuning._make_gain_map(zero_kd, "all", "log")
-    tuning._make_gain_map(zero_kd, "kp0,ki0", "log")  # fixed zero gains are fine
+        tuning.make_gain_map(zero_kd, "all", "log")
+    tuning.make_gain_map(zero_kd, "kp0,ki0", "log")  # fixed zero gains are fine
 
 
 # --- risk measures and loss terms -------------------------------------------------------------
@@ -81,21 +79,23 @@ def _cvar_ru(values, alpha):
     return min(c + np.mean(np.maximum(0.0, v - c)) / alpha for c in v)
 
 
-@pytest.mark.parametrize("n,alpha", [(8, 1.0), (8, 0.25), (10, 0.3), (10, 0.35), (7, 0.5), (5, 0.2), (5, 0.01)])
-def test_cvar_matches_rockafellar_uryasev(n, alpha):
+@pytest.mark.parametrize("n,tail", [(8, 1.0), (8, 0.25), (10, 0.3), (10, 0.35), (7, 0.5), (5, 0.2), (5, 0.01)])
+def test_cvar_matches_rockafellar_uryasev(n, tail):
+    """jaxsim.cvar at level alpha = 1 - tail: the worst ``tail`` fraction, on JAX and on host data."""
     v = np.random.default_rng(n).normal(size=n)
-    np.testing.assert_allclose(float(tuning.cvar(jnp.asarray(v), alpha)), _cvar_ru(v, alpha), rtol=1e-12)
+    np.testing.assert_allclose(float(jaxsim.cvar(jnp.asarray(v), 1.0 - tail)), _cvar_ru(v, tail), rtol=1e-12)
+    np.testing.assert_allclose(jaxsim.cvar(v, 1.0 - tail), _cvar_ru(v, tail), rtol=1e-12)
 
 
 def test_cvar_limits_and_gradient():
     v = jnp.asarray([0.3, 0.1, 0.7, 0.2])
-    np.testing.assert_allclose(tuning.cvar(v, 1.0), 0.325, rtol=1e-14)
-    np.testing.assert_allclose(tuning.cvar(v, 0.25), 0.7, rtol=1e-14)
-    np.testing.assert_allclose(tuning.cvar(v, 0.1), 0.7, rtol=1e-14)  # alpha < 1/n: the maximum
-    # alpha n = 1.5: worst in full, second worst with weight 1/2, over 1.5.
-    np.testing.assert_allclose(jax.grad(lambda x: tuning.cvar(x, 0.375))(v), [1 / 3, 0, 2 / 3, 0], rtol=1e-14)
+    np.testing.assert_allclose(jaxsim.cvar(v, 0.0), 0.325, rtol=1e-14)  # level 0: the mean
+    np.testing.assert_allclose(jaxsim.cvar(v, 0.75), 0.7, rtol=1e-14)
+    np.testing.assert_allclose(jaxsim.cvar(v, 0.9), 0.7, rtol=1e-14)  # tail < 1/n: the maximum
+    # (1 - alpha) n = 1.5: worst in full, second worst with weight 1/2, over 1.5.
+    np.testing.assert_allclose(jax.grad(lambda x: jaxsim.cvar(x, 0.625))(v), [1 / 3, 0, 2 / 3, 0], rtol=1e-14)
     with pytest.raises(ValueError, match="alpha"):
-        tuning.cvar(v, 0.0)
+        jaxsim.cvar(v, 1.0)
 
 
 def _fake_traj(y, u, ref, diverged):
@@ -143,8 +143,8 @@ def test_reverse_forward_and_finite_differences_agree_without_switches():
     """Two plants (K differs), CVaR with a fractional weight, all nine log-gains."""
     x0, c0, ref = _hold_scenario()
     params = dataclasses.replace(P, K=jnp.asarray([1e6, 7e5]))
-    gmap = tuning._make_gain_map(G, "all", "log")
-    loss = tuning.make_loss(params, ref, gain_map=gmap, risk="cvar", cvar_alpha=0.75, t_final=1.0,
+    gmap = tuning.make_gain_map(G, "all", "log")
+    loss = tuning.make_loss(params, ref, gain_map=gmap, risk="cvar", cvar_alpha=0.25, t_final=1.0,
                             x0=x0, controller_state0=c0)
     traj = simulate(params, G, ref, t_final=1.0, x0=x0, controller_state0=c0)
     assert np.all(np.asarray(traj.mode) == 0), "scenario must stay in positive contact"
@@ -172,7 +172,7 @@ def test_smoothed_gradient_matches_its_finite_difference_across_switches():
     kw = dict(t_final=2.0, mode_temperature=1e-3)
     traj = simulate(params, G, ref, t_final=2.0)
     assert int(jaxsim.count_switches(traj.mode)) >= 3, "the reversal must cross the gap"
-    gmap = tuning._make_gain_map(G, "all", "log")
+    gmap = tuning.make_gain_map(G, "all", "log")
     loss = tuning.make_loss(params, ref, gain_map=gmap, **kw)
     theta = jnp.zeros(9)
     g = np.asarray(jax.jit(jax.grad(lambda th: loss(th)[0]))(theta))
@@ -189,17 +189,17 @@ def test_hard_gradient_against_the_event_located_reference():
     """Without the drive limit the only discontinuities are the contact switches; the hard
     gradient then agrees with central differences of the event-located scipy integrator
     (the continuous-time loss) to well under 1 % in norm (docs/tuning.md has the 20 s case)."""
-    from jaxsim.reference import simulate_reference
+    from jaxsim.scipy_sim import simulate_scipy
 
     params = Params.default(V_max_d=jnp.inf)
     ref = jaxsim.paper_reference(1.0, 2.0)
     tf = 4.0
-    gmap = tuning._make_gain_map(G, "drive", "log")
+    gmap = tuning.make_gain_map(G, "drive", "log")
     loss = tuning.make_loss(params, ref, gain_map=gmap, t_final=tf)
     g = np.asarray(jax.grad(lambda th: loss(th)[0])(jnp.zeros(gmap.size)))
 
     def ref_loss(theta):
-        r = simulate_reference(params, gmap.to_gains(jnp.asarray(theta)), ref, t_final=tf)
+        r = simulate_scipy(params, gmap.to_gains(jnp.asarray(theta)), ref, t_final=tf)
         return np.sqrt(np.mean((r.x[:, 0] - r.ref) ** 2))
 
     h = 3e-3
@@ -210,7 +210,7 @@ def test_hard_gradient_against_the_event_located_reference():
 
 def test_divergent_plant_gets_the_penalty_and_a_finite_gradient():
     params = dataclasses.replace(P, K=jnp.asarray([1e6, 1e10]))  # RK4 unstable on the stiff mesh
-    gmap = tuning._make_gain_map(G, "mode0", "log")
+    gmap = tuning.make_gain_map(G, "mode0", "log")
     loss = tuning.make_loss(params, gain_map=gmap, t_final=0.5, divergence_penalty=3.0)
     (value, terms), grad = jax.value_and_grad(loss, has_aux=True)(jnp.zeros(3))
     np.testing.assert_array_equal(terms.diverged, [False, True])
@@ -220,7 +220,7 @@ def test_divergent_plant_gets_the_penalty_and_a_finite_gradient():
 
 
 def test_loss_does_not_retrace_for_new_plants():
-    gmap = tuning._make_gain_map(G, "all", "log")
+    gmap = tuning.make_gain_map(G, "all", "log")
     p1 = dataclasses.replace(P, B=jnp.asarray([5e-5, 2e-4]))
     f = jax.jit(tuning.make_loss(p1, gain_map=gmap, t_final=0.2))
     f(jnp.zeros(9), p1)
@@ -243,7 +243,8 @@ STEP_REF = jaxsim.step(0.5)
 def test_tune_lowers_the_loss_and_keeps_fixed_gains():
     res = tuning.tune(P, G, STEP_REF, steps=6, learning_rate=0.1, mask="kp0,kd0", **SHORT)
     h = res.history
-    assert h.loss.shape == (7,) and h.gains.shape == (7, 3, 3) and h.n_simulations[-1] == 7
+    assert h.loss.shape == (7,) and h.gains.kp.shape == (7, 3) and h.n_simulations[-1] == 7
+    np.testing.assert_array_equal(h.gains.kp[int(np.argmin(h.loss))], res.gains.kp)
     assert np.all(np.isfinite(h.grad_norm[:-1])) and np.isnan(h.grad_norm[-1])
     assert res.loss < res.initial_loss - 1e-3, (res.initial_loss, res.loss)
     # Each row's loss is the loss of that row's gains.
@@ -260,9 +261,10 @@ def test_forward_mode_tuning_follows_the_reverse_mode_path():
     kw = dict(steps=3, optimizer=optax.sgd(2.0), mask="mode0", **SHORT)
     rev = tuning.tune(P, G, STEP_REF, gradient="reverse", **kw)
     fwd = tuning.tune(P, G, STEP_REF, gradient="forward", **kw)
-    np.testing.assert_allclose(fwd.history.gains, rev.history.gains, rtol=1e-9)
+    for name in ("kp", "ki", "kd"):
+        np.testing.assert_allclose(getattr(fwd.history.gains, name), getattr(rev.history.gains, name), rtol=1e-9)
     np.testing.assert_allclose(fwd.history.grad_norm[:-1], rev.history.grad_norm[:-1], rtol=1e-8)
-    assert np.abs(rev.history.gains[-1] - rev.history.gains[0]).max() > 1e-3  # it moved
+    assert np.abs(rev.history.gains.kp[-1] - rev.history.gains.kp[0]).max() > 1e-3  # it moved
 
 
 @pytest.mark.parametrize("method", ["nelder-mead", "random"])

@@ -8,7 +8,7 @@ be batched and differentiated like parameters. Every reference offers:
   integrator then holds it over each step at the step's midpoint value, so that jumps on
   the step grid are exact (docs/model.md, "References");
 * ``numpy_value(t)`` and ``jump_times(t_final)``: the same signal in plain numpy, for the
-  scipy reference integrator (``jaxsim.reference``), which places a restart at each jump.
+  scipy reference integrator (``jaxsim.scipy_sim``), which places a restart at each jump.
 """
 
 from __future__ import annotations

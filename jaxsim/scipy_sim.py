@@ -8,7 +8,7 @@ adaptive, event-located, piecewise integration with ``scipy.integrate.solve_ivp`
   mode p (Algorithm 1), the drive saturation state (unsaturated / at +V_max_d / at
   -V_max_d), the anti-windup clamp (off / on / sliding, see below) and the anti-drive
   saturation state. Inside a segment the vector field is therefore smooth (up to the
-  max/min kinks of the "no-pull" law, see ``simulate_reference``).
+  max/min kinks of the "no-pull" law, see ``simulate_scipy``).
 * Terminal events locate where a discrete state changes: r3 = 0 and r4 = 0 (contact),
   V_d_cmd = +-V_max_d and V_a_cmd = +-V_max_a (saturation), e = 0 while the drive is
   saturated (clamp on / off), and the two exits of a sliding clamp. The new discrete
@@ -34,12 +34,12 @@ from scipy.integrate import solve_ivp
 
 __all__ = [
     "PARAM_SYMBOLS",
-    "ReferenceResult",
+    "ScipyTrajectory",
     "ZenoError",
     "closed_loop_rhs",
     "contact_mode_np",
     "energy",
-    "simulate_reference",
+    "simulate_scipy",
 ]
 
 PARAM_SYMBOLS: tuple[str, ...] = (
@@ -55,7 +55,7 @@ _CONTACT_LAWS = ("linear", "no_pull")
 _OFF, _ON, _SLIDE = 0, 1, 2
 
 DEFAULT_OUTPUT_DT = 1e-3
-"""Spacing [s] of the default output grid of ``simulate_reference``."""
+"""Spacing [s] of the default output grid of ``simulate_scipy``."""
 
 
 class ZenoError(RuntimeError):
@@ -556,7 +556,7 @@ def closed_loop_rhs(
     This is docs/model.md's field with the saturation and the clamp read from the state
     (``clip`` of the commands; dq = 0 when |V_d_cmd| > V_max_d and e V_d_cmd > 0). The
     integrator itself holds these as discrete states between located events and, where
-    the clamp would chatter, uses its Filippov sliding value (see ``simulate_reference``);
+    the clamp would chatter, uses its Filippov sliding value (see ``simulate_scipy``);
     the two agree everywhere off those boundaries.
 
     Args:
@@ -597,8 +597,8 @@ def closed_loop_rhs(
 
 
 @dataclasses.dataclass(frozen=True)
-class ReferenceResult:
-    """Trajectory of ``simulate_reference``, sampled on the output grid (right-continuous).
+class ScipyTrajectory:
+    """Trajectory of ``simulate_scipy``, sampled on the output grid (right-continuous).
 
     Attributes:
         t: (T,) output times [s].
@@ -690,7 +690,7 @@ def _validate_times(t_final: float, t_eval: Any) -> tuple[float, np.ndarray]:
     return t_final, t_eval
 
 
-def simulate_reference(
+def simulate_scipy(
     params: Any,
     gains: Any,
     reference: Any,
@@ -709,7 +709,7 @@ def simulate_reference(
     max_events: int = 1_000_000,
     zeno_count: int = 100,
     zeno_window: float = 1e-6,
-) -> ReferenceResult:
+) -> ScipyTrajectory:
     """Integrate the closed loop of docs/model.md adaptively, locating every switch.
 
     The integration is piecewise. Within a ``solve_ivp`` segment the discrete states are
@@ -785,7 +785,7 @@ def simulate_reference(
         zeno_window: ... within this many seconds [s] raise ``ZenoError``.
 
     Returns:
-        A ``ReferenceResult``.
+        A ``ScipyTrajectory``.
 
     Raises:
         ValueError: unknown controller / contact_law, t_final <= 0, bad shapes or
@@ -824,7 +824,7 @@ def simulate_reference(
     else:
         runner.run_sampled(z0, Ts)
     rec = runner.rec
-    return ReferenceResult(
+    return ScipyTrajectory(
         t=t_eval,
         x=rec.z[:, :6].copy(),
         q=rec.z[:, 6].copy(),

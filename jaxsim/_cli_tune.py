@@ -1,0 +1,70 @@
+"""``jaxsim tune``: tune the nine switched-PID gains by gradient descent through the loop.
+
+Starts from ``Gains.default()`` on the default preset with the backlash drawn
+log-uniformly from ``--backlash LO HI`` [m] (``--plants`` of them, seeded), minimises the
+mean (or CVaR, or max) RMSE over the paper's reference with Adam on log-gains, prints
+progress, and writes the tuned gains (``gains.json``, the ``Gains.to_flat`` table form)
+and the optimiser history (``history.csv``) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="out/tune", help="output folder (default: out/tune)")
+    parser.add_argument("--steps", type=int, default=40, help="Adam steps (default 40)")
+    parser.add_argument("--lr", type=float, default=0.1, help="learning rate on log-gains (default 0.1)")
+    parser.add_argument("--plants", type=int, default=16, help="plants in the training batch (default 16)")
+    parser.add_argument("--backlash", type=float, nargs=2, default=(2.5e-5, 4e-4), metavar=("LO", "HI"),
+                        help="log-uniform range of the backlash B [m] (default 2.5e-5 4e-4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the backlash draws (default 0)")
+    parser.add_argument("--t-final", type=float, default=20.0, help="horizon [s] (default 20)")
+    parser.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
+    parser.add_argument("--risk", choices=("mean", "cvar", "max"), default="mean",
+                        help="aggregation of the per-plant RMSE (default mean)")
+    parser.add_argument("--alpha", type=float, default=0.8, help="CVaR level (default 0.8: the worst 20 %%)")
+    parser.add_argument("--mask", default="all", help="free gains: all, drive, anti_drive, or e.g. kp0,kd0")
+    parser.add_argument("--gradient", choices=("reverse", "forward"), default="reverse")
+    parser.add_argument("--float32", action="store_true", help="float32 (default float64)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+
+    if not args.float32:
+        jax.config.update("jax_enable_x64", True)
+    import dataclasses
+
+    import numpy as np
+
+    from . import Params
+    from ._tuning import tune
+
+    lo, hi = args.backlash
+    if not (0 < lo <= hi):
+        raise ValueError(f"--backlash needs 0 < LO <= HI [m], got {lo} {hi}")
+    rng = np.random.default_rng(args.seed)
+    base = Params.default()
+    b = np.exp(rng.uniform(np.log(lo), np.log(hi), args.plants))
+    params = dataclasses.replace(base, B=jax.numpy.asarray(b, base.m.dtype))
+    print(f"jaxsim tune: {args.plants} plants, B ~ LogUniform[{lo:g}, {hi:g}] m (seed {args.seed}), "
+          f"{args.t_final:g} s paper reference, RK4 dt = {args.dt:g} s, {base.m.dtype}, loss = {args.risk} RMSE")
+    res = tune(params, steps=args.steps, learning_rate=args.lr, mask=args.mask, gradient=args.gradient,
+               risk=args.risk, cvar_alpha=args.alpha, t_final=args.t_final, dt=args.dt, checkpoint=True,
+               verbose=max(1, args.steps // 10))
+    os.makedirs(args.out, exist_ok=True)
+    flat = {k: float(v) for k, v in res.gains.to_flat().items()}
+    with open(os.path.join(args.out, "gains.json"), "w") as fh:
+        json.dump({"gains": flat, "loss_rad": res.loss, "initial_loss_rad": res.initial_loss,
+                   "method": res.method}, fh, indent=1)
+    h = res.history
+    with open(os.path.join(args.out, "history.csv"), "w") as fh:
+        fh.write("step,loss_rad,rmse_mean_rad,grad_norm,n_diverged,wall_time_s\n")
+        for k in range(len(h.loss)):
+            fh.write(f"{k},{h.loss[k]!r},{h.rmse_mean[k]!r},{h.grad_norm[k]!r},{h.n_diverged[k]},{h.wall_time[k]:.3f}\n")
+    print(f"loss {res.initial_loss:.6f} -> {res.loss:.6f} rad; wrote {args.out}/gains.json and history.csv")
+    return 0
