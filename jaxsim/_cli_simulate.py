@@ -21,7 +21,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-plot", action="store_true", help="skip the figure")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Reject bad option values before anything is computed (``jaxsim.cli.UsageError``)."""
+    from .cli import check_horizon, check_number
+
+    check_horizon(args.t_final, args.dt)
+    if args.backlash is not None:
+        check_number("--backlash", args.backlash, "m", nonnegative=True)
+
+
 def run(args: argparse.Namespace) -> int:
+    from .cli import prepare_out_dir
+
+    check_args(args)
+    prepare_out_dir(args.out)
     import jax
 
     if args.dtype == "float64":
@@ -32,7 +45,6 @@ def run(args: argparse.Namespace) -> int:
 
     params = Params.default() if args.backlash is None else Params.default(B=args.backlash)
     gains = Gains.default()
-    os.makedirs(args.out, exist_ok=True)
     print(f"jaxsim simulate: default preset (B = {float(params.B):g} m), {args.t_final:g} s, "
           f"RK4 dt = {args.dt:g} s, {args.dtype}")
     runs, metrics = {}, {}

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 
 
@@ -32,7 +33,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--float32", action="store_true", help="float32 (default float64)")
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Reject bad option values before anything is computed (``jaxsim.cli.UsageError``)."""
+    from .cli import UsageError, check_horizon, check_int, check_number
+
+    check_int("--steps", args.steps, 0)
+    check_number("--lr", args.lr, "log-gain/step", positive=True)
+    check_int("--plants", args.plants, 1)
+    check_int("--seed", args.seed, 0)
+    lo, hi = args.backlash
+    check_number("--backlash LO", lo, "m", positive=True)
+    check_number("--backlash HI", hi, "m", positive=True)
+    if not lo <= hi:
+        raise UsageError(f"--backlash needs LO <= HI [m], got {lo:g} {hi:g}")
+    check_horizon(args.t_final, args.dt)
+    if not (math.isfinite(args.alpha) and 0.0 <= args.alpha < 1.0):
+        raise UsageError(f"--alpha is a CVaR confidence level in [0, 1) (0.8: the worst 20 %), got {args.alpha!r}")
+    from ._tuning import gain_mask
+
+    try:
+        gain_mask(args.mask)
+    except ValueError as err:
+        raise UsageError(f"--mask {args.mask!r}: {err}") from None
+
+
 def run(args: argparse.Namespace) -> int:
+    from .cli import prepare_out_dir
+
+    check_args(args)
+    prepare_out_dir(args.out)
     import jax
 
     if not args.float32:
@@ -45,8 +74,6 @@ def run(args: argparse.Namespace) -> int:
     from ._tuning import tune
 
     lo, hi = args.backlash
-    if not (0 < lo <= hi):
-        raise ValueError(f"--backlash needs 0 < LO <= HI [m], got {lo} {hi}")
     rng = np.random.default_rng(args.seed)
     base = Params.default()
     b = np.exp(rng.uniform(np.log(lo), np.log(hi), args.plants))
@@ -56,7 +83,6 @@ def run(args: argparse.Namespace) -> int:
     res = tune(params, steps=args.steps, learning_rate=args.lr, mask=args.mask, gradient=args.gradient,
                risk=args.risk, cvar_alpha=args.alpha, t_final=args.t_final, dt=args.dt, checkpoint=True,
                verbose=max(1, args.steps // 10))
-    os.makedirs(args.out, exist_ok=True)
     flat = {k: float(v) for k, v in res.gains.to_flat().items()}
     with open(os.path.join(args.out, "gains.json"), "w") as fh:
         json.dump({"gains": flat, "loss_rad": res.loss, "initial_loss_rad": res.initial_loss,

@@ -156,9 +156,11 @@ def _settle_time(t, y, mask, first, last, yfinal, tol, interpolate):
     response passes through the band between two samples), which interpolating
     ``|y - yfinal|`` instead would get wrong.
 
-    Returns ``t[first]`` if no sample violates, NaN if the last sample violates.
+    Returns ``t[first]`` if no sample violates, NaN if the last sample violates. A NaN
+    sample is outside the band (a comparison with NaN is False, so "not inside" rather
+    than "outside" is the test): a response that ends in NaN has not settled.
     """
-    viol = mask & (jnp.abs(y - yfinal) > tol)
+    viol = mask & ~(jnp.abs(y - yfinal) <= tol)
     i = _last_index(viol)
     n = t.shape[-1]
     side = jnp.sign(y[jnp.clip(i, 0, n - 1)] - yfinal)
@@ -209,8 +211,15 @@ def _stepinfo_masked(t, y, mask, yinit, yfinal, settling_threshold, rise_limits,
     settling_time = _settle_time(
         t, y, mask, first, last, yfinal, settling_threshold * jnp.abs(dy), interpolate
     )
-    transient_time = _settle_time(
-        t, y, mask, first, last, yfinal, settling_threshold * _masked_max(err, mask), interpolate
+    # A non-finite peak error (the response, or yfinal, ran off to inf or NaN) makes the
+    # band itself inf or NaN, inside which everything or nothing would be: MATLAB reports
+    # such a response as not settled. A zero peak error is a response that never left
+    # yfinal, and _settle_time's t[first] is right for it.
+    e_max = _masked_max(err, mask)
+    transient_time = jnp.where(
+        jnp.isfinite(e_max),
+        _settle_time(t, y, mask, first, last, yfinal, settling_threshold * e_max, interpolate),
+        jnp.nan,
     )
 
     overshoot = jnp.maximum(0.0, 100.0 * (_masked_max(ynorm, mask) - 1.0))
@@ -239,6 +248,52 @@ def _stepinfo_masked(t, y, mask, yinit, yfinal, settling_threshold, rise_limits,
 def _as_float_arrays(t, y):
     dtype = jnp.result_type(jnp.asarray(t), jnp.asarray(y), float)
     return jnp.asarray(t, dtype=dtype), jnp.asarray(y, dtype=dtype), dtype
+
+
+def _is_traced(*values) -> bool:
+    return any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(values))
+
+
+def _check_times(fn: str, t) -> None:
+    """Concrete sample times [s]: finite and strictly increasing."""
+    if _is_traced(t):
+        return
+    tn = np.asarray(t, dtype=float)
+    if not np.all(np.isfinite(tn)):
+        raise ValueError(f"{fn}: t [s] must be finite (got a NaN or inf sample time)")
+    bad = np.flatnonzero(~(np.diff(tn) > 0))
+    if bad.size:
+        k = int(bad[0])
+        raise ValueError(f"{fn}: t [s] must be strictly increasing, got t[{k}] = {float(tn[k]):.10g} "
+                         f"then t[{k + 1}] = {float(tn[k + 1]):.10g}")
+
+
+def _check_options(fn: str, settling_threshold, rise_limits) -> None:
+    """Concrete ST in (0, 1) and rise limits 0 <= lo < hi <= 1 (fractions of the step)."""
+    try:
+        lo, hi = rise_limits
+    except (TypeError, ValueError):
+        raise ValueError(f"{fn}: rise_limits must be a pair (lo, hi) of fractions of the step, "
+                         f"got {rise_limits!r}") from None
+    if not _is_traced(settling_threshold):
+        st = np.asarray(settling_threshold, dtype=float)
+        if not np.all((st > 0.0) & (st < 1.0)):
+            raise ValueError(f"{fn}: settling_threshold is a fraction of the step in (0, 1) "
+                             f"(0.02 is 2 %), got {settling_threshold!r}")
+    if not _is_traced(lo, hi):
+        lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+        if not np.all((0.0 <= lo) & (lo < hi) & (hi <= 1.0)):
+            raise ValueError(f"{fn}: rise_limits (lo, hi) must satisfy 0 <= lo < hi <= 1 "
+                             f"(fractions of the step), got {rise_limits!r}")
+
+
+def _check_level(fn: str, name: str, value) -> None:
+    """A concrete, explicitly given yinit / yfinal [units of y] must be finite."""
+    if value is None or _is_traced(value):
+        return
+    v = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{fn}: {name} [units of y] must be finite, got {value!r}")
 
 
 def _check_1d(t, y):
@@ -305,9 +360,21 @@ def stepinfo(
 
     Returns:
         :class:`StepInfo` of scalars.
+
+    Raises:
+        ValueError: for concrete arguments only (traced ones are not known until they
+            run): ``t`` [s] not finite and strictly increasing, a non-finite ``yinit`` or
+            ``yfinal`` given explicitly, ``settling_threshold`` not in (0, 1),
+            ``rise_limits`` not 0 <= lo < hi <= 1, or shapes that do not match. A
+            response ``y`` with NaN or inf samples is data, not an error: what it makes
+            undefined is NaN, as in MATLAB.
     """
+    _check_options("stepinfo", settling_threshold, rise_limits)
+    _check_level("stepinfo", "yinit", yinit)
+    _check_level("stepinfo", "yfinal", yfinal)
     t, y, dtype = _as_float_arrays(t, y)
     _check_1d(t, y)
+    _check_times("stepinfo", t)
     yinit = jnp.zeros((), dtype) if yinit is None else jnp.asarray(yinit, dtype)
     yfinal = y[-1] if yfinal is None else jnp.asarray(yfinal, dtype)
     mask = jnp.ones(t.shape, dtype=bool)
@@ -353,9 +420,17 @@ def stepinfo_python_control(t, y, *, yfinal=None, settling_threshold=0.02, rise_
 
     Returns:
         :class:`StepInfo` of scalars.
+
+    Raises:
+        ValueError: for concrete arguments only: ``t`` [s] not finite and strictly
+            increasing, ``settling_threshold`` not in (0, 1), ``rise_limits`` not
+            0 <= lo < hi <= 1, or shapes that do not match. A non-finite ``yfinal`` is
+            allowed (python-control's unstable-system case, see above).
     """
+    _check_options("stepinfo_python_control", settling_threshold, rise_limits)
     t, y, dtype = _as_float_arrays(t, y)
     _check_1d(t, y)
+    _check_times("stepinfo_python_control", t)
     n = t.shape[0]
     idx = jnp.arange(n)
     yf = y[-1] if yfinal is None else jnp.asarray(yfinal, dtype)
@@ -440,15 +515,28 @@ def segment_stepinfo(
 
     Returns:
         :class:`StepInfo` whose fields have shape (S,). Segments without samples are NaN.
+
+    Raises:
+        ValueError: for concrete arguments only: ``t`` [s] not finite and strictly
+            increasing, ``segment_starts`` [s] not finite and strictly increasing,
+            ``settling_threshold`` not in (0, 1), ``rise_limits`` not 0 <= lo < hi <= 1,
+            or shapes that do not match.
     """
+    _check_options("segment_stepinfo", settling_threshold, rise_limits)
     t, y, dtype = _as_float_arrays(t, y)
     _check_1d(t, y)
+    _check_times("segment_stepinfo", t)
     ref = jnp.asarray(ref, dtype)
     if ref.shape != t.shape:
-        raise ValueError(f"ref must have the shape of t {t.shape}, got {ref.shape}")
+        raise ValueError(f"segment_stepinfo: ref must have the shape of t {t.shape}, got {ref.shape}")
     starts = jnp.atleast_1d(jnp.asarray(segment_starts, dtype))
     if starts.ndim != 1:
-        raise ValueError("segment_starts must be one-dimensional")
+        raise ValueError("segment_stepinfo: segment_starts [s] must be one-dimensional")
+    if not _is_traced(starts):
+        sn = np.asarray(starts, dtype=float)
+        if not (np.all(np.isfinite(sn)) and np.all(np.diff(sn) > 0)):
+            raise ValueError(f"segment_stepinfo: segment_starts [s] must be finite and strictly increasing, "
+                             f"got {tuple(sn.tolist())}")
     ends = jnp.concatenate([starts[1:], jnp.full((1,), jnp.inf, dtype)])
     st = jnp.asarray(settling_threshold, dtype)
     limits = _limits(rise_limits, dtype)

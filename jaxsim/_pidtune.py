@@ -22,7 +22,9 @@ recipe in the open:
 
 Every tuned loop is then *measured*: all gain crossovers and their phase margins (the
 reported margin is the one of smallest magnitude, as python-control's
-``stability_margins``), gain margins, the peak sensitivity, and closed-loop stability
+``stability_margins``), gain margins, the peak sensitivity (:func:`loop_margins`, which
+cannot step over a crossing however lightly damped the plant: see its docstring and
+docs/reliability.md; pidtune's candidate screening uses the same), and closed-loop stability
 from the eigenvalues of the loop including the controller states (the integral q and the
 derivative-filter state xf of the simulator's controller). The plant is open-loop
 unstable (the upright pendulum), so a phase margin alone says nothing about stability.
@@ -117,7 +119,9 @@ class LoopMargins(NamedTuple):
         phase_crossovers: (G,) frequencies where L crosses the negative real axis.
         gain_margins: (G,) 1 / |L| there (< 1 means the gain may only be *reduced* by that
             factor, as for an open-loop unstable plant at low frequency).
-        sensitivity_peak: Ms = max |1 / (1 + L)| over the grid.
+        sensitivity_peak: Ms = max |1 / (1 + L(j w))| over the frequencies (python-control's
+            ``1 / sm``), within 0.1 % by construction and to round-off in practice.
+        sensitivity_peak_frequency: where it occurs [rad/s] (python-control's ``wms``).
     """
 
     gain_crossovers: np.ndarray
@@ -127,6 +131,7 @@ class LoopMargins(NamedTuple):
     phase_crossovers: np.ndarray
     gain_margins: np.ndarray
     sensitivity_peak: float
+    sensitivity_peak_frequency: float
 
 
 @dataclasses.dataclass(frozen=True)
@@ -272,14 +277,172 @@ def _np_freqresp(sys: StateSpace, w) -> np.ndarray:
     return (sys.C[None] @ x)[:, 0, 0] + sys.D[0, 0]
 
 
-def _frequency_grid(sys: StateSpace, corners: Sequence[float], n: int = 6000) -> np.ndarray:
-    """Log grid spanning the plant's poles and the given corners, 4 decades beyond each end."""
-    mags = np.abs(np.linalg.eigvals(sys.A))
-    mags = list(mags[mags > 1e-9 * max(1.0, mags.max(initial=1.0))]) + list(corners)
-    mags = mags or [1.0]
-    lo = min(mags) * 1e-4
-    hi = max(mags) * 1e4
-    return np.logspace(np.log10(lo), np.log10(hi), n)
+def _plant_zeros(sys: StateSpace) -> np.ndarray:
+    """Finite zeros of a SISO ``(A, B, C, 0)`` [rad/s] (numpy only: no generalised eigensolver).
+
+    With relative degree r (the first r with C A^(r-1) B != 0) the zeros are the eigenvalues
+    of the zero dynamics: ``A - B (C A^(r-1) B)^-1 C A^r`` restricted to the kernel of
+    ``[C; C A; ...; C A^(r-1)]``, which that matrix maps into itself. Modes the loop cannot
+    see (uncontrollable or unobservable) come out as zeros too, cancelling their poles.
+
+    Returns:
+        (n - r,) complex zeros; empty for a zero transfer function.
+    """
+    A, B, C = sys.A, sys.B, sys.C
+    n = A.shape[0]
+    rows = []
+    for _ in range(n):
+        cv = float((C @ B)[0, 0])
+        # Relative to the sizes of its factors: a Markov parameter that is zero in exact
+        # arithmetic comes out as round-off of those sizes.
+        if abs(cv) > 1e-10 * np.linalg.norm(C) * np.linalg.norm(B):
+            break
+        rows.append(C)
+        C = C @ A
+    else:
+        return np.zeros(0, dtype=complex)
+    r = len(rows) + 1
+    if r == n:
+        return np.zeros(0, dtype=complex)
+    obs = np.vstack(rows + [C])  # C, C A, ..., C A^(r-1)
+    kernel = np.linalg.svd(obs)[2][r:].T  # orthonormal (n, n - r)
+    zero_dyn = A - B @ (C @ A) / cv
+    return np.linalg.eigvals(kernel.T @ zero_dyn @ kernel)
+
+
+def _pid_roots(gains: PID):
+    """Zeros and poles of C(s) = kp + ki/s + kd s/(1 + s/N) [rad/s]."""
+    kp, ki, kd, n_f = (float(v) for v in gains)
+    if math.isinf(n_f) or kd == 0.0:
+        num, poles = [kd, kp, ki], [0.0]
+    else:
+        # (kp + ki/s)(1 + s/N) + kd s, over (1 + s/N), times s / s.
+        num, poles = [kp / n_f + kd, kp + ki / n_f, ki], [0.0, -n_f]
+    num = np.trim_zeros(np.asarray(num, dtype=float), "f")
+    zeros = np.roots(num) if num.size > 1 else np.zeros(0)
+    return zeros.astype(complex), np.asarray(poles, dtype=complex)
+
+
+class _LoopRoots(NamedTuple):
+    """Zeros and poles of L = C P, which bound how fast log L(j w) can change."""
+
+    zeros: np.ndarray
+    poles: np.ndarray
+
+    @property
+    def all(self) -> np.ndarray:
+        return np.concatenate([self.zeros, self.poles])
+
+    def dlog(self, w) -> np.ndarray:
+        """d/dw log L(j w) (complex): real part d log|L|/dw, imaginary part d angle L/dw [1/(rad/s)]."""
+        jw = 1j * np.asarray(w, dtype=float)[:, None]
+        return 1j * (np.sum(1.0 / (jw - self.zeros[None]), axis=1) - np.sum(1.0 / (jw - self.poles[None]), axis=1))
+
+    def bounds(self, a, b):
+        """Bounds on the derivatives of log|L| and angle L over each [a, b] of the j w axis.
+
+        A root r = x + j y adds, with t = w - y, the terms ``+-t / (x^2 + t^2)`` to
+        d log|L| / dw, ``+-x / (x^2 + t^2)`` to d angle L / dw, and their derivatives
+        ``+-(x^2 - t^2) / (x^2 + t^2)^2`` and ``+-2 x t / (x^2 + t^2)^2``. Each is bounded
+        by its largest magnitude over the |t| of the interval, root by root. Keeping the
+        phase apart from the magnitude matters: far from a root its phase terms fall off
+        as 1/t^2 and 1/t^3, so a phase that creeps towards -180 deg without reaching it
+        (a resonance above crossover) is settled on a coarse grid.
+
+        Returns:
+            ``(mag1, phase1, mag2, phase2)``, each (K,): bounds of |f'|, |phi'|, |f''|,
+            |phi''| on the K intervals (inf where a root sits on the axis inside one).
+        """
+        r = self.all[None]
+        x = np.abs(r.real)
+        lo, hi = a[:, None] - r.imag, b[:, None] - r.imag
+        t_min = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)))
+        t_max = np.maximum(np.abs(lo), np.abs(hi))
+        x2 = x * x
+
+        def at(t):
+            return x2 + t * t
+
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1 = np.clip(x, t_min, t_max)
+            mag1 = t1 / at(t1)
+            phase1 = x / at(t_min)
+            mag2 = 1.0 / at(t_min)
+            t2 = np.clip(x / math.sqrt(3.0), t_min, t_max)
+            phase2 = 2.0 * x * t2 / at(t2) ** 2
+        # 0/0 only for a root on the axis inside the interval: a singular point of L.
+        terms = [np.where(np.isnan(m), np.inf, m) for m in (mag1, phase1, mag2, phase2)]
+        return tuple(np.sum(m, axis=1) for m in terms)
+
+
+def _loop_roots(sys: StateSpace, gains: PID) -> _LoopRoots:
+    cz, cp = _pid_roots(gains)
+    return _LoopRoots(np.concatenate([_plant_zeros(sys), cz]), np.concatenate([np.linalg.eigvals(sys.A), cp]))
+
+
+def _resonance_points(roots, lo: float, hi: float, du: float = 0.2) -> np.ndarray:
+    """Frequencies packed around every root near the imaginary axis.
+
+    A root r = x + j y makes log L vary on the scale of the distance |j w - r|, which is
+    |x| at w = |y| (|x| = zeta wn for a lightly damped pair, whose resonance is about
+    2 zeta wn wide). The points
+    ``|y| + |x| sinh(u)``, u = ±du/2, ±3du/2, ..., are spaced about du |x| within |x|
+    of the resonance and geometrically (ratio ~e^du) beyond, out to |y| on either side,
+    so every resonance is resolved however narrow. The resonance itself (u = 0) is left
+    out: for a root on the axis it is a singular point of L.
+    """
+    pts = []
+    for r in np.atleast_1d(roots):
+        y, x = abs(r.imag), abs(r.real)
+        if y == 0.0 or not (lo < y < hi):
+            continue
+        x = max(x, 1e-12 * y)
+        if x >= y:  # a well-damped root: the log grid resolves it
+            continue
+        u = du * (np.arange(math.ceil(math.asinh(y / x) / du)) + 0.5)
+        off = x * np.sinh(u)
+        pts.append(y + off)
+        pts.append(y - off[off < y])
+    out = np.concatenate(pts) if pts else np.zeros(0)
+    return out[(out > lo) & (out < hi)]
+
+
+def _robust_grid(roots, lo: float, hi: float, per_decade: int = 50) -> np.ndarray:
+    """Log grid on [lo, hi] with ``per_decade`` points per decade, plus the resonance points."""
+    n = max(2, int(math.ceil(per_decade * math.log10(hi / lo))) + 1)
+    return np.unique(np.concatenate([np.logspace(math.log10(lo), math.log10(hi), n),
+                                     _resonance_points(roots, lo, hi)]))
+
+
+def _loop_span(roots) -> tuple[float, float]:
+    """[1e-4 of the slowest, 1e4 times the fastest] nonzero root of L [rad/s]."""
+    mags = np.abs(np.asarray(roots))
+    mags = mags[np.isfinite(mags) & (mags > 1e-9 * max(1.0, mags.max(initial=1.0)))]
+    if not mags.size:
+        mags = np.ones(1)
+    return float(mags.min()) * 1e-4, float(mags.max()) * 1e4
+
+
+def _extend_span(loop, roots: "_LoopRoots", lo: float, hi: float) -> tuple[float, float]:
+    """Widen [lo, hi] past a gain crossover that the asymptotes put outside it.
+
+    Four decades beyond every nonzero root, L(j w) is ``c (j w)^n`` to within about 1e-4
+    (n the integer log-slope there: integrators, differentiators, the relative degree),
+    so ``|L| = 1`` has at most one more solution on each side, at
+    ``w_end |L(j w_end)|^(-1/n)``. An integrator with a small gain puts it far below the
+    slowest root, for instance. The span is widened to 100 times beyond it.
+    """
+    ends = np.array([lo, hi])
+    with np.errstate(divide="ignore"):
+        f = np.log(np.abs(loop(ends)))
+    slope = np.rint(ends * roots.dlog(ends).real)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w_star = ends * np.exp(-f / slope)
+    if slope[0] != 0 and np.isfinite(w_star[0]) and w_star[0] < lo:
+        lo = float(w_star[0]) / 100.0
+    if slope[1] != 0 and np.isfinite(w_star[1]) and w_star[1] > hi:
+        hi = float(w_star[1]) * 100.0
+    return lo, hi
 
 
 def _bisect_log(fun, w_lo, w_hi, iters: int = 60):
@@ -300,57 +463,195 @@ def _pm_of(l):
     return np.remainder(np.angle(l, deg=True), 360.0) - 180.0
 
 
+# Bounds are multiplied by this before they decide anything: the roots come from
+# eigensolvers, L from linear solves, and neither is exact.
+_BOUND_SAFETY = 2.0
+# An interval this narrow relative to its frequency is not split further (a double root
+# of |L| = 1 or a root of L on the axis: no finite refinement separates those).
+_MIN_REL_WIDTH = 1e-12
+_MAX_ROUNDS = 200
+
+
+def _merge(w, l, w_new, l_new):
+    order = np.argsort(np.concatenate([w, w_new]), kind="stable")
+    return np.concatenate([w, w_new])[order], np.concatenate([l, l_new])[order]
+
+
+def _settled(fa, fb, da, db, b1, b2, h, turn):
+    """Which intervals provably hold at most one zero of F, and which none.
+
+    ``fa, fb`` are F at the ends, ``da, db`` F' there, ``b1, b2`` bounds of |F'| and |F''|
+    over the interval of width h. None: |F| at an end exceeds b1 h (F cannot travel to
+    0), or the quadratic envelope from an end, ``|F + F' s| - b2 s^2 / 2``, stays > 0
+    (it is concave in s, so its ends decide). At most one: |F'| > b2 h at an end (F is
+    monotone). With ``turn`` (the phase), both also need b1 h < pi, so that 0 is not
+    met again a turn later.
+    """
+    half = 0.5 * b2 * h * h
+    none = ((np.abs(fa) > b1 * h) | (np.abs(fb) > b1 * h)
+            | ((fa * (fa + da * h) > 0) & (np.abs(fa + da * h) > half))
+            | ((fb * (fb - db * h) > 0) & (np.abs(fb - db * h) > half)))
+    mono = (np.abs(da) > b2 * h) | (np.abs(db) > b2 * h)
+    if turn:
+        small = b1 * h < np.pi
+        none, mono = none & small, mono & small
+    return none | mono
+
+
+def _isolate_crossings(loop, roots: _LoopRoots, w, l):
+    """Refine the grid until every interval provably holds at most one crossing of each kind.
+
+    The two functions are ``f = log|L|`` (zero at a gain crossover) and ``phi = angle(-L)``
+    in (-pi, pi] (zero at a phase crossover); ``_settled`` says, from their values and
+    derivatives at the ends of an interval and the bounds of ``_LoopRoots.bounds``
+    (multiplied by ``_BOUND_SAFETY``), whether the interval is settled for each.
+    Unsettled intervals are split at their geometric mean. A crossing is then exactly a
+    sign change at the ends of an interval.
+    """
+    for _ in range(_MAX_ROUNDS):
+        a, b = w[:-1], w[1:]
+        mag1, phase1, mag2, phase2 = (_BOUND_SAFETY * m for m in roots.bounds(a, b))
+        h = b - a
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.log(np.abs(l))
+            d = roots.dlog(w)
+        phi = np.angle(-l)
+        # phi continued from a across the interval (valid once it turns by less than pi).
+        phi_b = phi[:-1] + np.angle(l[1:] / l[:-1])
+        ok = (_settled(f[:-1], f[1:], d.real[:-1], d.real[1:], mag1, mag2, h, False)
+              & _settled(phi[:-1], phi_b, d.imag[:-1], d.imag[1:], phase1, phase2, h, True))
+        split = ~ok & (h > _MIN_REL_WIDTH * b)
+        if not split.any():
+            break
+        w_new = np.sqrt(a[split] * b[split])
+        w, l = _merge(w, l, w_new, loop(w_new))
+    return w, l
+
+
+def _sensitivity_peak(loop, roots: _LoopRoots, w, l, rtol: float = 1e-3):
+    """Ms = max |1/(1 + L)| and its frequency, by branch and bound, then a local polish.
+
+    On [a, b], ``|L(w) - L(a)| <= |L(a)| expm1(V)`` with V the bound on the change of
+    log L, which bounds ``|1 + L|`` from below. Intervals whose lower bound is within
+    ``rtol`` of the smallest sampled ``|1 + L|`` are split until none is; the sampled
+    minimum is then within ``rtol`` of the true one, and a golden-section search around
+    each near-best sample makes it exact to round-off.
+    """
+    for _ in range(_MAX_ROUNDS):
+        a, b = w[:-1], w[1:]
+        mag1, phase1, _, _ = roots.bounds(a, b)
+        h = b - a
+        # |log L(w) - log L(a)| <= h (|f'| + |phi'|) bounds.
+        grow = np.expm1(np.minimum(_BOUND_SAFETY * h * (mag1 + phase1), 700.0))
+        g = np.abs(1.0 + l)
+        best = np.min(g)
+        lower = np.maximum(g[:-1] - np.abs(l[:-1]) * grow, g[1:] - np.abs(l[1:]) * grow)
+        split = (lower < best * (1.0 - rtol)) & (h > _MIN_REL_WIDTH * b)
+        if not split.any():
+            break
+        w_new = np.sqrt(a[split] * b[split])
+        w, l = _merge(w, l, w_new, loop(w_new))
+    g = np.abs(1.0 + l)
+    best = np.min(g)
+    # The local minima of the samples that come near the best one; one golden-section
+    # search each, in log w, between its neighbours.
+    k = np.flatnonzero((g[1:-1] <= g[:-2]) & (g[1:-1] <= g[2:]) & (g[1:-1] <= best * (1.0 + 2.0 * rtol))) + 1
+    w_best, g_best = w[np.argmin(g)], best
+    if k.size:
+        def cost(x):
+            return np.abs(1.0 + loop(np.exp(x)))
+
+        lo, hi = np.log(w[k - 1]), np.log(w[k + 1])
+        ratio = 0.5 * (math.sqrt(5.0) - 1.0)
+        x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+        f1, f2 = cost(x1), cost(x2)
+        for _ in range(60):
+            left = f1 < f2
+            # Keep [lo, x2] (the old x1 becomes the new x2) or [x1, hi] (x2 becomes x1).
+            lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+            x_new = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
+            f_new = cost(x_new)
+            x1, x2, f1, f2 = (np.where(left, x_new, x2), np.where(left, x1, x_new),
+                              np.where(left, f_new, f2), np.where(left, f1, f_new))
+        xs, fs = np.concatenate([x1, x2]), np.concatenate([f1, f2])
+        j = int(np.argmin(fs))
+        if fs[j] < g_best:
+            w_best, g_best = math.exp(xs[j]), fs[j]
+    return 1.0 / float(g_best), float(w_best)
+
+
 def loop_margins(plant, gains: PID, w=None) -> LoopMargins:
     """Gain crossovers, phase margins, gain margins and Ms of L = C P.
 
-    Crossings are found as sign changes on a dense log grid (default: 6000 points from
-    1e-4 of the slowest plant pole or wc to 1e4 of the fastest) and refined by bisection
-    in log w. The conventions are python-control's ``stability_margins``: PM =
-    (angle L mod 360) - 180 at each crossover, and the reported one has the smallest |PM|.
+    No crossing can be missed, however narrow a resonance: the frequency axis is cut
+    into intervals that each provably hold at most one |L| = 1 crossing and at most one
+    -180 deg crossing (bounds on how fast log L(j w) can change, from the zeros and poles
+    of the plant and the controller: see ``_isolate_crossings``), and each crossing is
+    then refined by bisection in log w. The starting grid is log-spaced (50 points per
+    decade) from 1e-4 of the slowest to 1e4 times the fastest zero or pole of L, with
+    points packed around every lightly damped pole and zero (``_resonance_points``); the
+    guarantee covers that span. Ms is bounded the same way (``_sensitivity_peak``).
+
+    The conventions are python-control's ``stability_margins``: PM = (angle L mod 360) -
+    180 at each crossover, and the reported one has the smallest |PM|.
 
     Args:
         plant: SISO ``StateSpace`` or (num, den).
-        gains: ``PID``.
-        w: optional increasing frequency grid [rad/s].
+        gains: ``PID`` (finite gains).
+        w: optional increasing starting grid [rad/s]; the guarantee then covers
+            [w[0], w[-1]].
 
     Returns:
         ``LoopMargins``.
+
+    Raises:
+        ValueError: non-finite gains, or a grid that is not positive and increasing.
     """
     sys = _as_plant(plant)
-    if w is None:
-        # Corner frequencies of the controller join the plant's poles in fixing the span.
-        corners = [abs(gains.ki / gains.kp) if gains.kp else 0.0, abs(gains.kp / gains.kd) if gains.kd else 0.0,
-                   0.0 if math.isinf(gains.N) else gains.N]
-        w = _frequency_grid(sys, [c for c in corners if c > 0])
-    w = np.asarray(w, dtype=float)
+    if not all(math.isfinite(float(v)) for v in gains[:3]) or not float(gains.N) > 0:
+        raise ValueError(f"loop_margins: kp, ki, kd must be finite and N [rad/s] > 0, got {tuple(gains)}")
+    roots = _loop_roots(sys, gains)
 
     def loop(wk):
         return gains.freqresp(wk) * _np_freqresp(sys, wk)
 
-    l = loop(w)
-    logmag = np.log(np.abs(l))
-    idx = np.flatnonzero(np.sign(logmag[:-1]) != np.sign(logmag[1:]))
-    wgc = _bisect_log(lambda x: np.log(np.abs(loop(x))), w[idx], w[idx + 1]) if idx.size else np.zeros(0)
-    pms = _pm_of(loop(wgc)) if wgc.size else np.zeros(0)
+    empty = np.zeros(0)
+    if not np.any(np.asarray(gains[:3], dtype=float) != 0) or not np.any(loop(np.array([1.0, 2.0, 3.0])) != 0):
+        return LoopMargins(empty, empty, math.nan, math.inf, empty, empty, 1.0, math.nan)
+    if w is None:
+        lo, hi = _extend_span(loop, roots, *_loop_span(roots.all))
+        w = _robust_grid(roots.all, lo, hi)
+    else:
+        w = np.asarray(w, dtype=float)
+        if w.ndim != 1 or w.size < 2 or not (w[0] > 0 and np.all(np.diff(w) > 0) and np.isfinite(w[-1])):
+            raise ValueError("loop_margins: w [rad/s] must be a positive, increasing 1-D grid of >= 2 points")
+    w, l = _isolate_crossings(loop, roots, w, loop(w))
 
-    # Phase crossovers: Im L changes sign with Re L < 0.
-    im = np.imag(l)
-    jdx = np.flatnonzero((np.sign(im[:-1]) != np.sign(im[1:])) & (np.real(l[:-1]) < 0))
-    wpc = _bisect_log(lambda x: np.imag(loop(x)), w[jdx], w[jdx + 1]) if jdx.size else np.zeros(0)
+    logmag = np.log(np.abs(l))
+    idx = np.flatnonzero((logmag[:-1] > 0) != (logmag[1:] > 0))
+    wgc = _bisect_log(lambda x: np.log(np.abs(loop(x))), w[idx], w[idx + 1]) if idx.size else empty
+    pms = _pm_of(loop(wgc)) if wgc.size else empty
+
+    # Phase crossovers: phi = angle(-L) passes through 0. The continuation of phi over an
+    # isolated interval is phi(a) + angle(L(b) / L(a)) (it changes by less than pi).
+    phi = np.angle(-l)
+    phi_end = phi[:-1] + np.angle(l[1:] / l[:-1])
+    jdx = np.flatnonzero((phi[:-1] > 0) != (phi_end > 0))
+    wpc = _bisect_log(lambda x: np.imag(loop(x)), w[jdx], w[jdx + 1]) if jdx.size else empty
     if wpc.size:
         lp = loop(wpc)
         keep = np.real(lp) < 0
         wpc, gms = wpc[keep], 1.0 / np.abs(lp[keep])
     else:
-        gms = np.zeros(0)
+        gms = empty
 
     if wgc.size:
         k = int(np.argmin(np.abs(pms)))
         crossover, pm = float(wgc[k]), float(pms[k])
     else:
         crossover, pm = math.nan, math.inf
-    ms = float(np.max(np.abs(1.0 / (1.0 + l))))
-    return LoopMargins(wgc, pms, crossover, pm, wpc, gms, ms)
+    ms, w_ms = _sensitivity_peak(loop, roots, w, l)
+    return LoopMargins(wgc, pms, crossover, pm, wpc, gms, ms, w_ms)
 
 
 def closed_loop_matrix(plant, gains: PID) -> np.ndarray:
@@ -462,11 +763,27 @@ def _pidf_candidates(c_star, wc, split, tau):
     return kp, ki, kd, 1.0 / tf, ok
 
 
+def _meets_margin(sys, gains: PID, phase_margin: float) -> bool:
+    """Certified check of a PIDF candidate: the loop's phase margin (loop_margins') meets the target."""
+    return loop_margins(sys, gains).phase_margin >= phase_margin - 1e-6
+
+
+# How many of the best-scoring screened candidates get the certified margin check before
+# the search gives up on a round (each check is one loop_margins call).
+_PIDF_CHECKS = 25
+
+
 def _pidf_search(sys, wc, phase_margin, design_focus):
     weight = DESIGN_FOCUS_WEIGHTS[design_focus]
     w = np.logspace(np.log10(wc) - 2, np.log10(wc) + 2, 400)
     p = _np_freqresp(sys, w)
     p_wc = _np_freqresp(sys, wc)[0]
+    # The screen's grid: as loop_margins', packed around the plant's lightly damped poles
+    # and zeros, so a crossover inside a narrow resonance is not stepped over.
+    plant_roots = np.concatenate([np.linalg.eigvals(sys.A), _plant_zeros(sys)])
+    w_scr = _robust_grid(plant_roots, wc / 100.0, wc * 100.0, per_decade=100)
+    p_scr = _np_freqresp(sys, w_scr)
+    hidden = _hidden_modes(sys)
 
     def evaluate(extra, split, tau):
         extra, split, tau = np.meshgrid(extra, split, tau, indexing="ij")
@@ -474,12 +791,15 @@ def _pidf_search(sys, wc, phase_margin, design_focus):
         phi_l = np.deg2rad(-180.0 + phase_margin + extra)
         c_star = np.exp(1j * phi_l) / p_wc
         kp, ki, kd, nf, ok = _pidf_candidates(c_star, wc, split, tau)
-        s = 1j * w[None]
-        c = kp[:, None] + ki[:, None] / s + kd[:, None] * s / (1.0 + s / nf[:, None])
-        score = _objective_terms(p[None], c, w[None], wc, p_wc, weight)
-        # Screening on the search grid: every crossover in [wc/100, 100 wc] keeps the PM,
-        # and the closed loop is stable (full check on the winner below).
-        l = c * p[None]
+
+        def pid_on(wk):
+            s = 1j * wk[None]
+            return kp[:, None] + ki[:, None] / s + kd[:, None] * s / (1.0 + s / nf[:, None])
+
+        score = _objective_terms(p[None], pid_on(w), w[None], wc, p_wc, weight)
+        # Screening: every crossover in [wc/100, 100 wc] keeps the PM (read at the grid
+        # point before it, hence the 1 deg slack), and the closed loop is stable.
+        l = pid_on(w_scr) * p_scr[None]
         lm = np.log(np.abs(l))
         cross = np.sign(lm[:, :-1]) != np.sign(lm[:, 1:])
         pm_grid = _pm_of(l[:, :-1])
@@ -489,7 +809,6 @@ def _pidf_search(sys, wc, phase_margin, design_focus):
         if cand.size:
             mats = np.stack([closed_loop_matrix(sys, PID(kp[i], ki[i], kd[i], nf[i])) for i in cand])
             eig = np.linalg.eigvals(mats)
-            hidden = _hidden_modes(sys)
             # hidden modes stay eigenvalues: ignore eigenvalues that match one
             re_max = np.empty(cand.size)
             for j in range(cand.size):
@@ -499,26 +818,33 @@ def _pidf_search(sys, wc, phase_margin, design_focus):
                 re_max[j] = max(e.real for e in ev)
             stable[cand] = re_max < 0
         score = np.where(ok & pm_ok & stable, score, np.inf)
-        return score, (kp, ki, kd, nf), (extra, split, tau)
+        # The screen reads the PM on a grid; the best candidates are then checked exactly,
+        # best first, and the first one that keeps the margin is this round's answer.
+        best = None
+        for i in np.argsort(score)[:_PIDF_CHECKS]:
+            if not np.isfinite(score[i]):
+                break
+            if _meets_margin(sys, PID(kp[i], ki[i], kd[i], nf[i]), phase_margin):
+                best = int(i)
+                break
+        return best, score, (kp, ki, kd, nf), (extra, split, tau)
 
     extras = np.linspace(0.0, 30.0, 7)
     splits = np.linspace(0.02, 0.98, 25)
     taus = np.logspace(-2.5, 0.0, 21)
-    score, gains, coords = evaluate(extras, splits, taus)
-    best = int(np.argmin(score))
-    if not np.isfinite(score[best]):
+    best, score, gains, coords = evaluate(extras, splits, taus)
+    if best is None:
         return None, math.inf
     # Two rounds of local refinement around the best point.
     d_extra, d_split, d_ltau = 5.0, 0.04, 0.125
     for _ in range(2):
         e0, s0, t0 = (c[best] for c in coords)
-        score_r, gains_r, coords_r = evaluate(
+        k, score_r, gains_r, coords_r = evaluate(
             np.clip(e0 + np.linspace(-d_extra, d_extra, 5), 0.0, 30.0),
             np.clip(s0 + np.linspace(-d_split, d_split, 5), 1e-3, 1 - 1e-3),
             t0 * 10 ** np.linspace(-d_ltau, d_ltau, 5),
         )
-        k = int(np.argmin(score_r))
-        if score_r[k] <= score[best]:
+        if k is not None and score_r[k] <= score[best]:
             score, gains, coords, best = score_r, gains_r, coords_r, k
         d_extra, d_split, d_ltau = d_extra / 2.5, d_split / 2.5, d_ltau / 2.5
     kp, ki, kd, nf = (float(g[best]) for g in gains)

@@ -9,6 +9,11 @@ be batched and differentiated like parameters. Every reference offers:
   the step grid are exact (docs/model.md, "References");
 * ``numpy_value(t)`` and ``jump_times(t_final)``: the same signal in plain numpy, for the
   scipy reference integrator (``jaxsim.scipy_sim``), which places a restart at each jump.
+
+The constructor functions (``paper_reference``, ``step``, ``steps``, ``square_wave``,
+``sine``, ``samples``) check their concrete arguments and raise a ValueError naming the
+argument and its unit. The classes themselves check nothing: JAX rebuilds them with
+placeholder leaves under jit and vmap, and a traced argument is not checked either.
 """
 
 from __future__ import annotations
@@ -22,6 +27,54 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def _concrete(fn: str, name: str, unit: str, value):
+    """``value`` as a float numpy array, or None when it is traced (nothing to check then:
+    a placeholder's value is not known until it runs)."""
+    if isinstance(value, jax.core.Tracer):
+        return None
+    if isinstance(value, (list, tuple)) and any(isinstance(v, jax.core.Tracer) for v in value):
+        return None
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{fn}: {name} [{unit}] must be numbers, got {value!r}") from None
+
+
+def _check(fn: str, name: str, unit: str, value, *, positive=False, nonnegative=False):
+    """Finite (and, when asked, > 0 or >= 0) elementwise, or a ValueError naming it."""
+    v = _concrete(fn, name, unit, value)
+    if v is None:
+        return
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{fn}: {name} [{unit}] must be finite, got {value!r}")
+    if positive and not np.all(v > 0):
+        raise ValueError(f"{fn}: {name} [{unit}] must be > 0, got {value!r}")
+    if nonnegative and not np.all(v >= 0):
+        raise ValueError(f"{fn}: {name} [{unit}] must be >= 0, got {value!r}")
+
+
+def _check_staircase(fn: str, times, values):
+    """Segment start times [s] and levels [rad] of a staircase: same length >= 1 on the last
+    axis, finite, the times strictly increasing from 0."""
+    t, v = _concrete(fn, "times", "s", times), _concrete(fn, "values", "rad", values)
+    if (t is not None and t.ndim == 0) or (v is not None and v.ndim == 0):
+        raise ValueError(f"{fn}: times [s] and values [rad] must be sequences, got {times!r} and {values!r}")
+    if t is not None and v is not None and t.shape[-1] != v.shape[-1]:
+        raise ValueError(f"{fn}: times [s] and values [rad] must have the same length, got "
+                         f"{t.shape[-1]} times and {v.shape[-1]} values")
+    if t is not None:
+        if t.shape[-1] < 1:
+            raise ValueError(f"{fn}: needs at least one segment, got no times [s]")
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"{fn}: times [s] must be finite, got {times!r}")
+        if not np.all(t[..., 0] == 0):
+            raise ValueError(f"{fn}: the first time [s] must be 0 (the staircase starts with the run), got {times!r}")
+        if not np.all(np.diff(t, axis=-1) > 0):
+            raise ValueError(f"{fn}: times [s] must be strictly increasing, got {times!r}")
+    if v is not None and not np.all(np.isfinite(v)):
+        raise ValueError(f"{fn}: values [rad] must be finite, got {values!r}")
+
+
 def _register(cls, fields):
     return functools.partial(jax.tree_util.register_dataclass, data_fields=fields, meta_fields=[])(
         dataclasses.dataclass(frozen=True)(cls)
@@ -32,7 +85,8 @@ class PiecewiseConstant:
     """Staircase: ``values[i]`` on ``times[i] <= t < times[i+1]`` (right-continuous).
 
     Attributes:
-        times: (S,) increasing segment start times [s]; ``times[0]`` should be 0.
+        times: (S,) increasing segment start times [s]; ``times[0]`` is 0 (``steps``
+            checks it).
         values: (S,) levels [rad]. Before ``times[0]`` the first level holds.
     """
 
@@ -65,21 +119,42 @@ def paper_reference(level: float = 1.0, t_reverse: float = 10.0, dtype: Any = No
 
     The paper (Section 4) reverses direction at t = 10 s but gives no levels; 1 rad then
     0 rad is the project's stated assumption (docs/model.md).
+
+    Raises:
+        ValueError: a non-finite ``level`` [rad], or ``t_reverse`` [s] not finite and > 0.
     """
+    _check("paper_reference", "level", "rad", level)
+    _check("paper_reference", "t_reverse", "s", t_reverse, positive=True)
     return PiecewiseConstant(
         times=jnp.asarray([0.0, t_reverse], dtype=dtype), values=jnp.asarray([level, 0.0], dtype=dtype)
     )
 
 
 def step(level: float = 1.0, t_step: float = 0.0, initial: float = 0.0, dtype: Any = None) -> PiecewiseConstant:
-    """A step from ``initial`` to ``level`` [rad] at ``t_step`` [s]."""
+    """A step from ``initial`` to ``level`` [rad] at ``t_step`` [s].
+
+    Raises:
+        ValueError: non-finite levels [rad], or ``t_step`` [s] not finite and >= 0.
+    """
+    _check("step", "level", "rad", level)
+    _check("step", "initial", "rad", initial)
+    _check("step", "t_step", "s", t_step, nonnegative=True)
     return PiecewiseConstant(
         times=jnp.asarray([0.0, t_step], dtype=dtype), values=jnp.asarray([initial, level], dtype=dtype)
     )
 
 
 def steps(times, values, dtype: Any = None) -> PiecewiseConstant:
-    """A staircase through ``values`` [rad] starting at ``times`` [s] (first time 0)."""
+    """A staircase through ``values`` [rad] starting at ``times`` [s].
+
+    Args:
+        times: (S,) segment start times [s]: finite, strictly increasing, the first 0.
+        values: (S,) levels [rad], finite; ``values[i]`` holds from ``times[i]``.
+
+    Raises:
+        ValueError: if ``times`` and ``values`` differ in length or break the rules above.
+    """
+    _check_staircase("steps", times, values)
     return PiecewiseConstant(times=jnp.asarray(times, dtype=dtype), values=jnp.asarray(values, dtype=dtype))
 
 
@@ -179,15 +254,44 @@ Samples = _register(Samples, ["values", "dt"])
 
 
 def samples(values, dt: float, dtype: Any = None) -> Samples:
-    """A user reference array, one value [rad] per integration step of ``dt`` [s]."""
+    """A user reference array, one value [rad] per integration step of ``dt`` [s].
+
+    Raises:
+        ValueError: ``values`` [rad] empty, a scalar or not finite, or ``dt`` [s] not finite
+            and > 0.
+    """
+    v = _concrete("samples", "values", "rad", values)
+    if v is not None:
+        if v.ndim == 0 or v.shape[-1] == 0:
+            raise ValueError(f"samples: values [rad] must be a non-empty sequence, one per step, got {values!r}")
+        if not np.all(np.isfinite(v)):
+            raise ValueError("samples: values [rad] must be finite (got a NaN or inf)")
+    _check("samples", "dt", "s", dt, positive=True)
     return Samples(values=jnp.asarray(values, dtype=dtype), dt=jnp.asarray(dt, dtype=dtype))
 
 
 def square_wave(amplitude: float = 1.0, period: float = 10.0, offset: float = 0.0, dtype: Any = None) -> SquareWave:
-    """A square wave of ``amplitude`` [rad] and ``period`` [s] about ``offset`` [rad]."""
+    """A square wave of ``amplitude`` [rad] and ``period`` [s] about ``offset`` [rad].
+
+    Raises:
+        ValueError: non-finite ``amplitude`` or ``offset`` [rad], or ``period`` [s] not
+            finite and > 0.
+    """
+    _check("square_wave", "amplitude", "rad", amplitude)
+    _check("square_wave", "period", "s", period, positive=True)
+    _check("square_wave", "offset", "rad", offset)
     return SquareWave(*(jnp.asarray(v, dtype=dtype) for v in (amplitude, period, offset)))
 
 
 def sine(amplitude: float = 0.5, frequency: float = 0.1, offset: float = 0.0, phase: float = 0.0, dtype: Any = None) -> Sine:
-    """A sine of ``amplitude`` [rad] and ``frequency`` [Hz] about ``offset`` [rad]."""
+    """A sine of ``amplitude`` [rad] and ``frequency`` [Hz] about ``offset`` [rad].
+
+    Raises:
+        ValueError: non-finite ``amplitude``, ``offset`` or ``phase`` [rad], or
+            ``frequency`` [Hz] not finite and >= 0.
+    """
+    _check("sine", "amplitude", "rad", amplitude)
+    _check("sine", "frequency", "Hz", frequency, nonnegative=True)
+    _check("sine", "offset", "rad", offset)
+    _check("sine", "phase", "rad", phase)
     return Sine(*(jnp.asarray(v, dtype=dtype) for v in (amplitude, frequency, offset, phase)))

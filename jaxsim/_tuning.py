@@ -443,6 +443,49 @@ class TuneResult:
     method: str
 
 
+def _check_number(fn: str, name: str, value, unit: str, *, lo=None, lo_open=True, hi=None,
+                  optional=False) -> None:
+    """A concrete finite scalar above ``lo`` (or at it, with ``lo_open=False``) and below
+    ``hi``; else a ValueError naming the option and its unit."""
+    if value is None and optional:
+        return
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{fn}: {name} [{unit}] must be a number, got {value!r}") from None
+    if isinstance(value, bool) or not math.isfinite(v):
+        raise ValueError(f"{fn}: {name} [{unit}] must be a finite number, got {value!r}")
+    too_low = lo is not None and (v <= lo if lo_open else v < lo)
+    if too_low or (hi is not None and v >= hi):
+        if hi is None:
+            need = f"{'>' if lo_open else '>='} {lo:g}"
+        else:
+            need = f"in {'(' if lo_open else '['}{lo:g}, {hi:g})"
+        raise ValueError(f"{fn}: {name} [{unit}] must be {need}, got {value!r}")
+
+
+def _check_int(fn: str, name: str, value, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{fn}: {name} must be an int >= {minimum}, got {value!r}")
+
+
+def _check_loss_options(fn, risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
+                        divergence_penalty, verbose) -> None:
+    """The loss options ``tune`` and ``tune_gradient_free`` share, checked before any tracing."""
+    if risk not in RISKS:
+        raise ValueError(f"{fn}: risk must be one of {RISKS}, got {risk!r}")
+    _check_number(fn, "cvar_alpha", cvar_alpha, "-", lo=0.0, lo_open=False, hi=1.0)
+    _check_number(fn, "overshoot_weight", overshoot_weight, "-", lo=0.0, lo_open=False)
+    _check_number(fn, "effort_weight", effort_weight, "rad/V^2", lo=0.0, lo_open=False)
+    _check_number(fn, "voltage_weight", voltage_weight, "rad/V^2", lo=0.0, lo_open=False)
+    _check_number(fn, "voltage_limit", voltage_limit, "V", lo=0.0, optional=True)
+    if voltage_weight and voltage_limit is None:
+        raise ValueError(f"{fn}: voltage_weight > 0 needs a voltage_limit [V]")
+    # A penalty <= 0 would make diverging the best thing a plant can do.
+    _check_number(fn, "divergence_penalty", divergence_penalty, "rad", lo=0.0)
+    _check_int(fn, "verbose", verbose, 0)
+
+
 def _gains_matrix(g: Gains) -> np.ndarray:
     return np.stack([np.asarray(g.kp), np.asarray(g.ki), np.asarray(g.kd)])
 
@@ -489,8 +532,8 @@ def tune(
         steps: optimiser steps.
         optimizer: any ``optax.GradientTransformation`` on theta (default
             ``optax.adam(learning_rate)``).
-        learning_rate: for the default optimiser; theta is a log-gain (``"log"``), so
-            0.05 is a ~5 % gain change per step.
+        learning_rate: for the default optimiser, finite and > 0 (or an optax schedule);
+            theta is a log-gain (``"log"``), so 0.05 is a ~5 % gain change per step.
         mask: free gains, see ``gain_mask`` (default all nine).
         parameterization: ``"log"`` or ``"relative"`` (see ``GainMap``).
         gradient: ``"reverse"`` (default) or ``"forward"`` (see ``value_and_grad_fn``).
@@ -509,13 +552,22 @@ def tune(
         ``TuneResult``.
 
     Raises:
-        ValueError: on invalid options, before tracing.
+        ValueError: on invalid options, before tracing: ``steps`` not an int >= 0,
+            ``learning_rate`` not finite and > 0, ``risk`` / ``gradient`` unknown,
+            ``cvar_alpha`` not in [0, 1), a weight not finite and >= 0, ``voltage_limit``
+            not finite and > 0, ``divergence_penalty`` not finite and > 0, a bad mask or
+            parameterization; then whatever ``simulate`` rejects (dt, t_final, ...).
     """
+    _check_int("tune", "steps", steps, 0)
+    if not callable(learning_rate):  # an optax schedule is checked by optax
+        _check_number("tune", "learning_rate", learning_rate, "theta/step", lo=0.0)
+    if gradient not in GRADIENT_MODES:
+        raise ValueError(f"tune: gradient mode must be one of {GRADIENT_MODES}, got {gradient!r}")
+    _check_loss_options("tune", risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
+                        divergence_penalty, verbose)
     dtype = jnp.result_type(params.m)
     gains0 = Gains.default(dtype) if gains0 is None else gains0
     gmap = make_gain_map(gains0, mask, parameterization)
-    if not (isinstance(steps, (int, np.integer)) and steps >= 0):
-        raise ValueError(f"steps must be an int >= 0, got {steps!r}")
     reference = paper_reference(dtype=dtype) if reference is None else reference
     _check_simulation(params, gains0, reference, sim_kwargs)
     loss = make_loss(params, reference, gain_map=gmap, risk=risk, cvar_alpha=cvar_alpha,
@@ -618,11 +670,19 @@ def tune_gradient_free(
 
     Returns:
         ``TuneResult`` whose history has one row per evaluation (``grad_norm`` NaN).
+
+    Raises:
+        ValueError: on invalid options, before tracing: an unknown ``method``,
+            ``max_evals`` not an int >= 1, ``initial_step`` not finite and > 0, ``seed``
+            not an int >= 0, and the loss options as ``tune``.
     """
     if method not in ("nelder-mead", "random"):
-        raise ValueError(f"method must be 'nelder-mead' or 'random', got {method!r}")
-    if not (isinstance(max_evals, (int, np.integer)) and max_evals >= 1):
-        raise ValueError(f"max_evals must be an int >= 1, got {max_evals!r}")
+        raise ValueError(f"tune_gradient_free: method must be 'nelder-mead' or 'random', got {method!r}")
+    _check_int("tune_gradient_free", "max_evals", max_evals, 1)
+    _check_number("tune_gradient_free", "initial_step", initial_step, "theta", lo=0.0)
+    _check_int("tune_gradient_free", "seed", seed, 0)
+    _check_loss_options("tune_gradient_free", risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight,
+                        voltage_limit, divergence_penalty, verbose)
     dtype = jnp.result_type(params.m)
     gains0 = Gains.default(dtype) if gains0 is None else gains0
     gmap = make_gain_map(gains0, mask, parameterization)

@@ -368,6 +368,36 @@ def test_never_settles_or_never_rises_gives_nan():
     assert np.isnan(float(flat.rise_time)) and np.isnan(float(flat.settling_time))
 
 
+def test_transient_time_is_nan_when_the_response_never_settles():
+    """MATLAB: SettlingTime and TransientTime are NaN when y is still outside the band at
+    the end of the data. A response that runs off to inf or NaN (a diverged simulation)
+    is such a response, whatever its peak error makes of the band; before the fix
+    TransientTime came out 0.0 for it (an inf or NaN band contains nothing to violate)."""
+    diverging = np.array([0.0, 0.5, 1.2, 1e3, np.inf, np.inf])
+    for s in (si(T6, diverging, yfinal=1.0), stepinfo(T6, diverging, yfinal=1.0)):
+        assert np.isnan(float(s.transient_time)) and np.isnan(float(s.settling_time))
+    blown_up = np.array([0.0, 0.5, 0.9, 1.0, np.nan, np.nan])  # default yfinal = y[-1] = NaN
+    for s in (jax.jit(stepinfo)(T6, blown_up), stepinfo(T6, blown_up)):
+        assert np.isnan(float(s.transient_time)) and np.isnan(float(s.settling_time))
+    # A NaN tail after a settled-looking start is not settled either (yfinal given).
+    s = stepinfo(T6, np.array([0.0, 1.0, 1.0, 1.0, 1.0, np.nan]), yfinal=1.0)
+    assert np.isnan(float(s.transient_time)) and np.isnan(float(s.settling_time))
+    # A finite response still outside the band at its last sample: NaN as well.
+    s = si(T6, np.array([0.0, 0.6, 0.8, 0.9, 0.95, 0.97]), yfinal=1.0)
+    assert np.isnan(float(s.transient_time)) and np.isnan(float(s.settling_time))
+    # Peak error 0: the response never left the band, TransientTime = t[0] (MATLAB).
+    s = stepinfo(T6 + 3.0, np.full(6, 2.0), yinit=0.0, yfinal=2.0)
+    assert float(s.transient_time) == 3.0
+    # The per-segment form of a run that diverges in its second segment.
+    t = np.arange(10.0)
+    ref = np.where(t < 5, 1.0, 0.0)
+    y = np.array([0.0, 0.9, 1.0, 1.0, 1.0, 1.0, 3.0, 50.0, np.inf, np.nan])
+    seg = segment_stepinfo(t, y, ref, (0.0, 5.0))
+    # Segment 0 settles: band 0.02 of its peak error 1, last exit at 0.98 on [1, 2].
+    assert float(seg.transient_time[0]) == pytest.approx(1.0 + (0.98 - 0.9) / (1.0 - 0.9), rel=1e-12)
+    assert np.isnan(float(seg.transient_time[1])) and np.isnan(float(seg.settling_time[1]))
+
+
 # --------------------------------------------------------------------------------------
 # Transformations
 # --------------------------------------------------------------------------------------

@@ -262,3 +262,104 @@ def test_errors():
         pidtune(([1.0], [1.0, 3.0, 3.0, 1.0]), 5.0, 60.0, "PI")
     with pytest.raises(ValueError, match="SISO"):
         pidtune(linearize(Params.default(dtype=jnp.float64), 0), 8.36, 60.0)
+
+
+# --------------------------------------------------------------------------------------
+# Lightly damped loops: no crossing may be missed (docs/reliability.md)
+# --------------------------------------------------------------------------------------
+
+
+def _res(zeta, wn=1.0):
+    """Denominator of a resonance: s^2 + 2 zeta wn s + wn^2."""
+    return [1.0, 2.0 * zeta * wn, wn * wn]
+
+
+# (label, num, den, PID, python-control's Ms is trusted). Each loop crosses |L| = 1 or
+# -180 deg inside a resonance (or an anti-resonance) far narrower than any fixed grid's
+# step at the smaller dampings.
+LIGHT_LOOPS = [
+    ("issue: 1/(s^2+0.002s+1), PI", [1.0], _res(1e-3), PID(0.004, 4e-6, 0.0), True),
+] + [
+    (f"resonance zeta={z:g}", [1.0], _res(z), PID(4 * z, 4e-3 * z, 0.0), True) for z in (1e-2, 1e-4)
+] + [
+    (f"integrator x resonance zeta={z:g}", [100.0], np.polymul([1.0, 0.0], _res(z, 10.0)), PID(0.5, 0.05, 0.0),
+     False) for z in (1e-3, 1e-4)
+] + [
+    (f"two resonances zeta={z:g}", [1.0], np.polymul(_res(z), _res(z, 3.0)), PID(20 * z, 2 * z, 2 * z), True)
+    for z in (1e-3, 1e-4)
+] + [
+    (f"non-minimum-phase zero, zeta={z:g}", [-0.2, 1.0], _res(z), PID(4 * z, 4e-3 * z, 0.0, 50.0), True)
+    for z in (1e-3, 1e-4)
+] + [
+    ("anti-resonance (zeros zeta=1e-4)", _res(1e-4, 2.0), np.polymul([1.0, 1.0], _res(0.3)),
+     PID(0.8, 0.3, 0.05, 100.0), True),
+]
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+@pytest.mark.parametrize("label, num, den, g, ms_trusted", LIGHT_LOOPS, ids=[c[0] for c in LIGHT_LOOPS])
+def test_margins_of_lightly_damped_loops_match_python_control(label, num, den, g, ms_trusted):
+    """Every gain and phase crossover of python-control's stability_margins (its exact
+    polynomial method), with the same margins; Ms against python-control's response."""
+    m = loop_margins((num, den), g)
+    loop = _ctrl_loop(tf2ss(num, den), g)
+    gm, pm, sm, wpc, wgc, wms = control.stability_margins(loop, returnall=True)
+    order = np.argsort(wgc)
+    assert m.gain_crossovers.size == np.size(wgc) >= 1
+    np.testing.assert_allclose(m.gain_crossovers, np.asarray(wgc)[order], rtol=1e-9)
+    np.testing.assert_allclose(m.phase_margins, np.asarray(pm)[order], atol=1e-5)
+    # Far above every pole and zero the phase of some of these loops creeps towards -180
+    # deg (as -180 + 1e-3/w for the first); python-control's polynomial roots then put
+    # round-off "crossings" at ~1e6 rad/s. Compare below 1e4 rad/s.
+    keep = (np.asarray(wpc) > 0) & (np.asarray(wpc) < 1e4)
+    assert np.all(m.phase_crossovers < 1e4)
+    np.testing.assert_allclose(m.phase_crossovers, np.sort(np.asarray(wpc)[keep]), rtol=1e-9)
+    np.testing.assert_allclose(m.gain_margins, np.asarray(gm)[keep][np.argsort(np.asarray(wpc)[keep])], rtol=1e-7)
+    _, pm_min, sm_min, _, wgc_min, wms_min = control.stability_margins(loop)
+    assert m.phase_margin == pytest.approx(pm_min, abs=1e-5)
+    assert m.crossover == pytest.approx(wgc_min, rel=1e-9)
+    # Ms: python-control's own L at our peak frequency gives our Ms, and no frequency of
+    # a dense grid across the resonances (python-control's evaluation) exceeds it.
+    assert 1.0 / abs(1.0 + loop(1j * m.sensitivity_peak_frequency)) == pytest.approx(m.sensitivity_peak, rel=1e-9)
+    w = np.concatenate([np.linspace(0.5, 3.5, 20001), np.linspace(9.0, 11.0, 2001), np.logspace(-3, 3, 2001)])
+    assert np.max(1.0 / np.abs(1.0 + loop(1j * w))) <= m.sensitivity_peak * (1 + 1e-9)
+    if ms_trusted:
+        assert m.sensitivity_peak == pytest.approx(1.0 / sm_min, rel=1e-6)
+        assert m.sensitivity_peak_frequency == pytest.approx(wms_min, rel=1e-6)
+
+
+def test_issue_example_phase_margin_is_30_degrees():
+    """The reported case: a fixed log grid stepped over both resonance crossings (PM 90.2
+    deg); python-control says 30.0 deg at 1.0017 rad/s, with Ms = 1 / 0.41421."""
+    m = loop_margins(([1.0], _res(1e-3)), PID(0.004, 4e-6, 0.0))
+    assert m.gain_crossovers.size == 3
+    assert m.phase_margin == pytest.approx(30.0, abs=1e-3)
+    assert m.crossover == pytest.approx(1.00173, rel=1e-5)
+    assert m.sensitivity_peak == pytest.approx(1 / 0.41421, rel=1e-4)
+
+
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")
+def test_pidtune_screens_lightly_damped_loops_robustly():
+    """pidtune's automatic crossover and PIDF search judge candidates with the robust
+    margins: whatever they return, python-control confirms PM >= target, Ms <= 2 (auto)
+    and closed-loop stability. (A fixed grid accepted PI at wc = 1 rad/s on the
+    resonance below, whose Ms is 2.73.)"""
+    returned = 0
+    cases = [(([1.0], _res(1e-3)), None, "PI"), (([1.0], np.polymul([0.1, 1.0], _res(1e-3))), None, "PID2Z"),
+             (([1.0], np.polymul([1.0, 1.0], _res(3e-4))), None, "PID2Z"),
+             (([1.0], np.polymul([0.1, 1.0], _res(1e-4))), 4.0, "PIDF")]
+    for plant, wc, form in cases:
+        try:
+            g, info = pidtune(plant, wc, 60.0, form)
+        except ValueError as err:
+            assert "no crossover" in str(err)
+            continue
+        returned += 1
+        loop = _ctrl_loop(tf2ss(*plant), g)
+        _, pm, sm, _, _, _ = control.stability_margins(loop)
+        assert pm >= 60.0 - 1e-3
+        assert info.phase_margin == pytest.approx(pm, abs=1e-5)
+        if wc is None:
+            assert 1.0 / sm <= 2.0 + 1e-9 and info.margins.sensitivity_peak <= 2.0
+        assert np.all(control.feedback(loop, 1).poles().real < 0)
+    assert returned >= 2
