@@ -69,6 +69,7 @@ from ._summary import metric_unit as metric_unit
 from ._summary import reference_segments as reference_segments
 from ._summary import rmse as rmse
 from ._summary import summarize as summarize
+from ._evaluate import evaluate as evaluate
 
 # Linearisation and the open pidtune
 from ._linearize import StateSpace as StateSpace

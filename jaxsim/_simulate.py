@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
@@ -192,7 +192,46 @@ def simulate(
 
     Raises:
         ValueError: on invalid values (naming the field), before any tracing.
+
+    To reduce each run to its metrics without storing the trajectory, use
+    ``jaxsim.evaluate`` with the same options.
     """
+    setup = prepare(params, gains, reference, t_final=t_final, dt=dt, controller=controller, x0=x0,
+                    controller_state0=controller_state0, method=method, save_every=save_every,
+                    contact_law=contact_law, controller_period=controller_period, checkpoint=checkpoint,
+                    divergence_threshold=divergence_threshold, mode_temperature=mode_temperature)
+    return run(setup, TrajectoryObserver(buffered=not checkpoint))
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """Validated, canonical inputs of one closed-loop computation (``prepare``'s result).
+
+    Attributes:
+        arrays: ``(params, gains, reference, z0, dt, threshold, temperature)``, one dtype.
+        static: hashable options that fix the compiled program (step counts, names).
+        batch_shape: the broadcast batch shape of the leaves.
+        t_final: horizon [s] (a Python float).
+        dt: step [s] (a Python float).
+        dtype: the floating dtype of the computation.
+    """
+
+    arrays: tuple
+    static: tuple
+    batch_shape: tuple
+    t_final: float
+    dt: float
+    dtype: Any
+
+    @property
+    def options(self) -> dict:
+        return dict(self.static)
+
+
+def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAULT_DT, controller="switched",
+            x0=None, controller_state0=None, method="rk4", save_every=1, contact_law="linear",
+            controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None) -> Setup:
+    """Validate ``simulate``'s arguments (before any tracing) and canonicalise them."""
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
         params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
@@ -216,13 +255,17 @@ def simulate(
     lead = np.broadcast_shapes(x0.shape[:-1], c0.shape[:-1])
     z0 = jnp.concatenate([jnp.broadcast_to(x0, lead + (6,)), jnp.broadcast_to(c0, lead + (2,))], axis=-1)
     batch_shape = _leaf_batch_shape(params, gains, z0)
-    return _simulate_jit(
-        params, gains, reference, z0, jnp.asarray(dt, dtype=dtype),
-        jnp.asarray(divergence_threshold, dtype=dtype),
-        None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype),
-        n_steps=n_steps, save_every=int(save_every), controller=controller, contact_law=contact_law,
-        method=method, sample_every=sample_every, checkpoint=bool(checkpoint), batch_shape=batch_shape,
-    )
+    arrays = (params, gains, reference, z0, jnp.asarray(dt, dtype=dtype), jnp.asarray(divergence_threshold, dtype=dtype),
+              None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype))
+    static = (("n_steps", n_steps), ("save_every", int(save_every)), ("controller", controller),
+              ("contact_law", contact_law), ("method", method), ("sample_every", sample_every),
+              ("checkpoint", bool(checkpoint)))
+    return Setup(arrays, static, tuple(batch_shape), float(t_final), float(dt), np.dtype(dtype))
+
+
+def run(setup: Setup, observer) -> Any:
+    """Run the closed loop of ``setup`` under one jit, reporting every saved sample to ``observer``."""
+    return _run_jit(*setup.arrays, observer=observer, batch_shape=setup.batch_shape, **setup.options)
 
 
 def _segment_length(n: int) -> int:
@@ -234,13 +277,114 @@ def _segment_length(n: int) -> int:
     return best
 
 
+class Sample(NamedTuple):
+    """What an observer sees at saved sample j (batch on the minor axis, ``size`` lanes).
+
+    Attributes:
+        j: sample index (int32 scalar), t = j * save_every * dt.
+        t: sample time [s] (scalar).
+        z: (8, size) closed-loop state [x (6), q, xf]; a diverged run's state is frozen at
+            its last finite value (the trajectory reports NaN there, the metrics are masked:
+            finite values keep gradients of the other runs free of NaN).
+        mode: (size,) contact mode p at z (hard, Algorithm 1).
+        u: (2, size) voltages acting from t on [V] (after saturation).
+        bad: (size,) the run has diverged (at or before this sample).
+        ref: the reference acting from t on [rad] (scalar).
+    """
+
+    j: jax.Array
+    t: jax.Array
+    z: jax.Array
+    mode: jax.Array
+    u: jax.Array
+    bad: jax.Array
+    ref: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajectoryObserver:
+    """Stores every saved sample: the observer of ``simulate``.
+
+    Two layouts, the same numbers:
+
+    * ``buffered`` (default): blocks of samples are transposed while they are in cache
+      and written into batch-major output buffers carried by the loop, so the trajectory
+      never exists in the scan's time-major layout. Measured (batch 1024, 20 s,
+      save_every=1, float64): 2.2x the final-state-only run, against 5-7x for stacking
+      time-major and transposing at the end (XLA's CPU transpose of (T, C, batch) to
+      (batch, T, C) alone took 2.7 s of the 4.4-6.3 s).
+    * ``stacked``: the scan stacks each sample, one transpose at the end. Used with
+      ``checkpoint=True``, whose rematerialised segments must not carry the buffers.
+    """
+
+    buffered: bool = True
+
+    def block_length(self, n_saved: int) -> int:
+        # Blocks of up to 32 samples (a divisor of n_saved): 32 x 10 words x 1024 lanes of
+        # float64 is 2.6 MB, the order of the L2 cache.
+        return max(d for d in range(1, min(32, n_saved) + 1) if n_saved % d == 0)
+
+    def init(self, z0, n_saved, ref_at):
+        if not self.buffered:
+            return ()
+        size = z0.shape[1:]
+        return (jnp.zeros(size + (n_saved, 6), z0.dtype), jnp.zeros(size + (n_saved, 2), z0.dtype),
+                jnp.zeros(size + (n_saved, 2), z0.dtype), jnp.zeros(size + (n_saved,), jnp.int32))
+
+    @staticmethod
+    def _masked(sample: Sample):
+        # A diverged run reads NaN from its divergence on.
+        nan = jnp.asarray(jnp.nan, sample.z.dtype)
+        return jnp.where(sample.bad, nan, sample.z), sample.mode, jnp.where(sample.bad, nan, sample.u)
+
+    def update(self, state, sample: Sample):
+        return state, self._masked(sample)
+
+    def block(self, state, outs, j0, after: Sample):
+        if not self.buffered:
+            return state, outs
+        # The block's samples and the one after it, (block + 1, ...), batch moved first.
+        z, mode, u = (jnp.concatenate([a, b[None]]) for a, b in zip(outs, self._masked(after)))
+        lead = (0,) * (z.ndim - 2)
+        minor = lambda a: jnp.moveaxis(a, (0, 1), (-2, -1)) if a.ndim > 2 else a  # (*size, block + 1, C)
+        xs, cs, us, ms = state
+        state = (jax.lax.dynamic_update_slice(xs, minor(z[:, :6]), lead + (j0, 0)),
+                 jax.lax.dynamic_update_slice(cs, minor(z[:, 6:]), lead + (j0, 0)),
+                 jax.lax.dynamic_update_slice(us, minor(u), lead + (j0, 0)),
+                 jax.lax.dynamic_update_slice(ms, jnp.moveaxis(mode, 0, -1), lead + (j0,)))
+        return state, None
+
+    def finish(self, state, stacked, last: Sample, t, ref, batch_shape, size):
+        if self.buffered:
+            # The last block wrote the last sample (its "after" sample) in place: a write here,
+            # outside the loop, would copy the whole buffer.
+            xs, cs, us, ms = state
+            if batch_shape:  # (size, T, C) -> (*batch, T, C): a free reshape
+                xs, cs, us = (a.reshape(batch_shape + a.shape[-2:]) for a in (xs, cs, us))
+                ms = ms.reshape(batch_shape + ms.shape[-1:])
+        else:
+            zs, ms, us = (jnp.concatenate([a, b[None]]) for a, b in zip(stacked, self._masked(last)))
+
+            def to_major(a):
+                # (T, C, size) -> (*batch, T, C); (T, size) -> (*batch, T).
+                if not batch_shape:
+                    return a
+                a = jnp.moveaxis(a, -1, 0)
+                return a.reshape(batch_shape + a.shape[1:])
+
+            zs, ms, us = to_major(zs), to_major(ms), to_major(us)
+            xs, cs = zs[..., :6], zs[..., 6:]
+        diverged = last.bad.reshape(batch_shape) if batch_shape else last.bad
+        return Trajectory(t=t, x=xs, mode=ms, u=us, ref=ref, controller_state=cs, diverged=diverged)
+
+
 @functools.partial(
     jax.jit,
     static_argnames=("n_steps", "save_every", "controller", "contact_law", "method", "sample_every",
-                     "checkpoint", "batch_shape"),
+                     "checkpoint", "batch_shape", "observer"),
 )
-def _simulate_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_steps, save_every, controller,
-                  contact_law, method, sample_every, checkpoint, batch_shape):
+def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_steps, save_every, controller,
+             contact_law, method, sample_every, checkpoint, batch_shape, observer):
     size = math.prod(batch_shape)
 
     def to_minor(a, trailing=0):
@@ -270,85 +414,104 @@ def _simulate_jit(params, gains, reference, z0, dt, threshold, temperature, *, n
         return controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature)
 
     def closed_loop(t, z, r_step):
+        """(dz/dt, (mode, applied voltages)) of the continuous closed loop at (t, z)."""
         p, u, dq, dxf, w = control(z, r_step if piecewise else reference(t))
         dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w)
-        return jnp.concatenate([dx, dq[None], dxf[None]])
+        return jnp.concatenate([dx, dq[None], dxf[None]]), (p, u)
 
     def plant_only(t, z, u):
+        """(dz/dt, mode) with the voltages u held (sampled controller)."""
         r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
         p = mode_from_deflection(r3, r4)
         w = None if temperature is None else mode_weights(r3, r4, temperature)
         dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w)
-        return jnp.concatenate([dx, jnp.zeros_like(z[6:])])
-
-    def applied_u(carry, k):
-        # The voltages acting from step k on (recorded with each saved sample).
-        z, u_held, _, _ = carry
-        u = control(z, ref_from(k * dt))[1]
-        return u if sample_every is None else jnp.where(k % sample_every == 0, u, u_held)
+        return jnp.concatenate([dx, jnp.zeros_like(z[6:])]), p
 
     def one_step(carry, k):
+        """Step k -> k + 1. Also returns the mode and voltages at step k's start, which the
+        first stage evaluates anyway: a saved sample records them without recomputing."""
         # r_step = ref_from(t_k) travels in the carry (computed at the end of the previous
         # step): computed here, XLA fuses it into every stage kernel and LLVM no longer
-        # vectorises the rows that read the error (benchmarks/_proposed_core.py).
+        # vectorises the rows that read the error (benchmarks/results/proposed_core.diff).
         z, u_held, bad, r_step = carry
         t_k = k * dt
         if sample_every is None:
-            z_new = step(lambda t, y: closed_loop(t, y, r_step), t_k, z, dt)
+            f = lambda t, y: closed_loop(t, y, r_step)[0]
+            k1, (p, u) = closed_loop(t_k, z, r_step)
+            z_new = step(f, t_k, z, dt, k1=k1)
         else:
             is_sample = k % sample_every == 0
             _, u_new, dq, dxf, _ = control(z, r_step)
-            u_held = jnp.where(is_sample, u_new, u_held)
+            u = jnp.where(is_sample, u_new, u_held)
+            u_held = u
             ts = sample_every * dt
             ctrl = jnp.where(is_sample, z[6:] + ts * jnp.stack([dq, dxf]), z[6:])
-            z_new = step(lambda t, y: plant_only(t, y, u_held), t_k, z, dt)
+            f = lambda t, y: plant_only(t, y, u)[0]
+            k1, p = plant_only(t_k, z, u)
+            z_new = step(f, t_k, z, dt, k1=k1)
             z_new = jnp.concatenate([z_new[:6], ctrl])
         bad_new = bad | jnp.any(~(jnp.abs(z_new) < threshold), axis=0)
         z_new = jnp.where(bad_new, z, z_new)
-        return (z_new, u_held, bad_new, ref_from((k + 1) * dt)), None
+        sample = (z, p, u, bad, r_step)
+        return (z_new, u_held, bad_new, ref_from((k + 1) * dt)), sample
 
     step_fn = jax.checkpoint(one_step) if checkpoint else one_step
 
-    def record(carry, k):
-        z, _, bad, _ = carry
-        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
-        mode = mode_from_deflection(r3, r4)
-        u = applied_u(carry, k)
-        nan = jnp.asarray(jnp.nan, z.dtype)
-        return jnp.where(bad, nan, z), mode, jnp.where(bad, nan, u)
+    def sample_at(carry, j):
+        """Saved sample j from the carry at its step k = j * save_every, as one_step reports it."""
+        z, u_held, bad, r = carry
+        k = j * save_every
+        t_k = k * dt
+        if sample_every is None:
+            _, (p, u) = closed_loop(t_k, z, r)
+        else:
+            u = jnp.where(k % sample_every == 0, control(z, r)[1], u_held)
+            p = plant_only(t_k, z, u)[1]
+        # The sample time as Trajectory.t computes it (j * (save_every * dt)), bit for bit.
+        return Sample(jnp.asarray(j), j * (save_every * dt), z, p, u, bad, r)
 
-    def chunk(carry, j):
+    def chunk(state, j):
+        # Saved sample j is the start of step k0 = j * save_every: its first step is peeled
+        # so that its stage-1 evaluation provides the sample.
+        carry, obs = state
         k0 = j * save_every
-        out = record(carry, k0)
-        carry, _ = jax.lax.scan(step_fn, carry, k0 + jnp.arange(save_every))
-        return carry, out
+        carry, (z, p, u, bad, r) = step_fn(carry, k0)
+        if save_every > 1:
+            carry, _ = jax.lax.scan(lambda c, k: (step_fn(c, k)[0], None), carry, k0 + 1 + jnp.arange(save_every - 1))
+        obs, out = observer.update(obs, Sample(j, j * (save_every * dt), z, p, u, bad, r))
+        return (carry, obs), out
 
+    # Samples 0 .. n_saved - 1 run in blocks of `block` samples, which the observer folds
+    # into its state whole (vectorised over the block, once per block instead of once per
+    # sample); with checkpointing, segments of blocks are rematerialised: O(sqrt(T))
+    # carries stored instead of T.
     n_saved = n_steps // save_every
+    block = observer.block_length(n_saved)
+    n_blocks = n_saved // block
+    per_segment = _segment_length(n_blocks) if checkpoint else n_blocks
+
+    def run_block(state, j0):
+        state, outs = jax.lax.scan(chunk, state, j0 + jnp.arange(block))
+        carry, obs = state
+        # The sample after the block (the next block's first, or the last one of the run),
+        # for observers that write it in place here: written again by the next block with
+        # the same value, and dropped by the compiler where no observer reads it.
+        obs, outs = observer.block(obs, outs, j0, sample_at(carry, j0 + block))
+        return (carry, obs), outs
+
+    def run_segment(state, j0s):
+        return jax.lax.scan(run_block, state, j0s)
+
+    if checkpoint:
+        run_segment = jax.checkpoint(run_segment)
     u0 = jnp.zeros((2,) + z0.shape[1:], z0.dtype)
     carry0 = (z0, u0, jnp.zeros(z0.shape[1:], bool), ref_from(jnp.zeros((), dt.dtype)))
-    if checkpoint:
-        seg = _segment_length(n_saved)
-
-        @jax.checkpoint
-        def segment(carry, js):
-            return jax.lax.scan(chunk, carry, js)
-
-        carry, outs = jax.lax.scan(segment, carry0, jnp.arange(n_saved).reshape(n_saved // seg, seg))
-        outs = jax.tree_util.tree_map(lambda a: a.reshape((n_saved,) + a.shape[2:]), outs)
-    else:
-        carry, outs = jax.lax.scan(chunk, carry0, jnp.arange(n_saved))
-    last = record(carry, n_steps)
-    zs, modes, us = (jnp.concatenate([a, b[None]]) for a, b in zip(outs, last))
+    state0 = (carry0, observer.init(z0, n_saved + 1, lambda j: ref_from(j * (save_every * dt))))
+    starts = (jnp.arange(n_blocks) * block).reshape(n_blocks // per_segment, per_segment)
+    (carry, obs), outs = jax.lax.scan(run_segment, state0, starts)
+    outs = jax.tree_util.tree_map(lambda a: a.reshape((n_saved,) + a.shape[3:]), outs)
+    # The last sample (t = t_final) has no step after it: its mode and voltages once more.
+    last = sample_at(carry, n_saved)
     t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
     ref = jax.vmap(ref_from)(t)
-
-    def to_major(a):
-        # (T, C, size) -> (*batch, T, C); (T, size) -> (*batch, T).
-        if not batch_shape:
-            return a
-        a = jnp.moveaxis(a, -1, 0)
-        return a.reshape(batch_shape + a.shape[1:])
-
-    zs, modes, us = to_major(zs), to_major(modes), to_major(us)
-    diverged = carry[2].reshape(batch_shape) if batch_shape else carry[2]
-    return Trajectory(t=t, x=zs[..., :6], mode=modes, u=us, ref=ref, controller_state=zs[..., 6:], diverged=diverged)
+    return observer.finish(obs, outs, last, t, ref, batch_shape, size)

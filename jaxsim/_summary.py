@@ -39,6 +39,11 @@ METRICS: dict[str, tuple[str, str]] = {
     "energy_a": ("J", "integral |V_a i_a| dt, trapezoid rule"),
     "effort_d": ("V^2 s", "integral V_d^2 dt, trapezoid rule"),
     "effort_a": ("V^2 s", "integral V_a^2 dt, trapezoid rule"),
+    "overshoot_ms": ("rad^2", "mean over the samples of max(0, s (theta1 - r))^2, s the sign of the last change of r "
+                              "(the first from theta1(0) to r(0)): the excursion past the reference in the direction "
+                              "of travel, squared"),
+    "voltage_excess_ms": ("V^2", "mean over the samples of max(0, |V_d| - V_lim)^2 + max(0, |V_a| - V_lim)^2, V_lim "
+                                 "the voltage_limit option (default inf: 0); a headroom below the saturation"),
     "diverged": ("bool", "the state left divergence_threshold or became non-finite (floats NaN, counts -1)"),
     "lost": ("bool", "not diverged, but |theta1 - r| > pi/2 rad at some sample"),
     "not_settled": ("bool", "neither, but theta1 is outside the settling band of the last segment at t_final"),
@@ -86,14 +91,38 @@ def rmse(traj: Trajectory) -> jax.Array:
 
 
 def reference_segments(reference, t_final: float) -> tuple[float, ...]:
-    """Start times [s] of the constant pieces of a staircase reference; () for a smooth one."""
+    """Start times [s] of the constant pieces of a staircase reference; () for a smooth one.
+
+    Needs the reference's concrete values (a reference built inside a jitted function is
+    traced: pass the segment starts explicitly there).
+    """
     if not getattr(reference, "piecewise_constant", False):
         return ()
-    return (0.0,) + tuple(float(t) for t in reference.jump_times(float(t_final)))
+    try:
+        jumps = reference.jump_times(float(t_final))
+    except jax.errors.TracerArrayConversionError:
+        raise ValueError("the reference's values are traced (built inside jit): pass segment_starts explicitly, "
+                         "e.g. reference_segments(ref, t_final) computed outside") from None
+    return (0.0,) + tuple(float(t) for t in jumps)
+
+
+def step_direction(y0, ref):
+    """Sign of the last change of the reference at each sample, (*batch, T).
+
+    The first change is from the initial output ``y0`` (*batch) to ``ref[0]``; 0 until the
+    reference has changed.
+    """
+    prev = jnp.concatenate([jnp.broadcast_to(y0[..., None], y0.shape + (1,)),
+                            jnp.broadcast_to(ref[:-1], y0.shape + ref[:-1].shape)], axis=-1)
+    jump = ref - prev
+    idx = jnp.arange(ref.shape[-1])
+    last = jax.lax.cummax(jnp.where(jump != 0, idx, -1), axis=jump.ndim - 1)
+    sign_at = jnp.take_along_axis(jnp.sign(jump), jnp.clip(last, 0, None), axis=-1)
+    return jnp.where(last >= 0, sign_at, 0.0)
 
 
 def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None, *,
-              settling_threshold: float = 0.02) -> dict:
+              settling_threshold: float = 0.02, voltage_limit: float = math.inf) -> dict:
     """Every metric of ``METRICS`` for each run of a trajectory, as (*batch) arrays.
 
     Args:
@@ -104,6 +133,7 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
             and ``()`` for a smooth reference).
         settling_threshold: the settling band of the step metrics, a fraction of each
             step (MATLAB's SettlingTimeThreshold, default 0.02).
+        voltage_limit: V_lim of ``voltage_excess_ms`` [V] (default inf).
 
     Returns:
         dict keyed by ``metric_names(len(segment_starts))``: ``rmse``, ``max_abs_error``,
@@ -111,7 +141,8 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
         definitions with yinit = the output at the segment's first sample, yfinal = the
         segment's reference level, times from the segment start); ``mode_switches``,
         ``gap_entries`` (int32), ``time_in_gap`` [s]; peak voltages [V] and currents [A];
-        ``energy_d``/``energy_a`` [J] and ``effort_d``/``effort_a`` [V^2 s]; the flags
+        ``energy_d``/``energy_a`` [J] and ``effort_d``/``effort_a`` [V^2 s];
+        ``overshoot_ms`` [rad^2] and ``voltage_excess_ms`` [V^2] (smooth penalties); the flags
         ``diverged``, ``lost``, ``not_settled``, ``failed``. A diverged run's float
         metrics are NaN and its counts -1.
     """
@@ -147,6 +178,10 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
     out["energy_a"] = control_energy(traj.t, v_a, i_a)
     out["effort_d"] = effort(traj.t, v_d)
     out["effort_a"] = effort(traj.t, v_a)
+    past = jnp.maximum(0.0, step_direction(y[..., 0], traj.ref) * (y - traj.ref))
+    out["overshoot_ms"] = jnp.mean(past * past, axis=-1)
+    excess = jnp.maximum(0.0, jnp.abs(traj.u) - voltage_limit)
+    out["voltage_excess_ms"] = jnp.mean(jnp.sum(excess * excess, axis=-1), axis=-1)
     return _with_flags(out, traj.diverged, starts)
 
 

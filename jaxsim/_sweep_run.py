@@ -1,10 +1,12 @@
 """Running a sweep: chunked, sharded over devices, resumable, with per-sample metrics.
 
-The data path of one chunk (all inside one jitted, ``shard_map``-ped function, so full
-trajectories never leave it unless asked for):
+The data path of one chunk (all inside one jitted, ``shard_map``-ped function):
 
-    sample columns (b,) -> Params / Gains leaves with a batch axis -> simulate (batch-minor
-    inside) -> per-sample metrics (b,) [+ decimated trajectories]
+    sample columns (b,) -> Params / Gains leaves with a batch axis -> evaluate (the
+    closed loop with streamed metrics, batch-minor inside) -> per-sample metrics (b,)
+    [+ trajectories, only when asked for: a second simulation that stores them]
+
+No (b, T) array exists unless trajectories are asked for, so a chunk's memory is O(b).
 
 Why the chunk sizes are multiples of 16 per device: XLA's CPU backend runs elementwise
 loops in vector lanes, with a scalar remainder loop whose rounding can differ in the last
@@ -46,20 +48,18 @@ DEFAULT_MEMORY_BUDGET = 512 << 20
 def bytes_per_sample(spec: Sweep, trajectories_every: int | None = None) -> int:
     """Estimated memory one sample adds to a chunk's peak [bytes].
 
-    Per saved step the simulation materialises the closed-loop state (8 words), the
-    voltages (2) and the mode in its scan output and again in the batch-major
-    ``Trajectory``; the step metrics add a few masks per reference segment. The count
-    below, 16 + 2 per segment words per saved step, is the measured marginal peak RSS of
-    benchmarks/bench_sweep.py (about 14.5 words per saved step, 2 segments, float64)
-    with a 40 % margin. The process adds a fixed ~0.5 GB (Python, JAX, the compile) on
-    top of the chunks.
+    The metrics are streamed (``jaxsim.evaluate``): per run the loop carries the
+    closed-loop state, its RK4 stages and the metric accumulators, a few hundred words
+    whatever the horizon; 512 words is the estimate, with a margin. Stored trajectories
+    (``trajectories_every``) add x, u and the mode per kept step, on device and on the
+    host. The process adds a fixed ~0.5 GB (Python, JAX, the compile) on top of the
+    chunks.
     """
     itemsize = 8 if spec.dtype == "float64" else 4
-    n_seg = max(1, len(segment_starts(spec)))
-    per = spec.n_saved * (16 + 2 * n_seg) * itemsize
+    n_seg = len(segment_starts(spec))
+    per = (512 + 16 * n_seg) * itemsize
     if trajectories_every:
-        # The returned (decimated) x, u and mode, held on device and on the host.
-        per += (spec.n_steps // trajectories_every + 1) * 9 * itemsize * 2
+        per += (spec.n_steps // trajectories_every + 1) * 11 * itemsize * 2
     return int(per)
 
 
@@ -108,7 +108,7 @@ def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _St
 
 
 def _chunk_metrics(cols, base_p, base_g, reference, st: _Static):
-    """Simulate one (device) batch of samples and reduce each run to its metrics.
+    """Simulate one (device) batch of samples and reduce each run to its metrics (streamed).
 
     Args:
         cols: dict of (b,) sample values of the swept atomic fields [SI].
@@ -122,27 +122,27 @@ def _chunk_metrics(cols, base_p, base_g, reference, st: _Static):
     """
     import jax.numpy as jnp
 
+    from ._evaluate import evaluate
     from ._params import GAIN_FIELDS, PARAM_FIELDS, Gains
     from ._simulate import simulate
-    from ._summary import summarize
 
     b = next(iter(cols.values())).shape[0]
     params = dataclasses.replace(base_p, **{f: v for f, v in cols.items() if f in PARAM_FIELDS})
     dtype = base_p.m.dtype
     gains = Gains.from_flat({f: v for f, v in cols.items() if f in GAIN_FIELDS}, dtype, default=base_g)
-    traj = simulate(
-        params, gains, reference, t_final=st.t_final, dt=st.dt, controller=st.controller,
+    options = dict(
+        t_final=st.t_final, dt=st.dt, controller=st.controller, method=st.method, contact_law=st.contact_law,
+        controller_period=st.controller_period, divergence_threshold=st.divergence_threshold,
         # x0 carries the batch axis, so the runs are batched even if only gains vary.
-        x0=jnp.zeros((b, 6), dtype), method=st.method, save_every=st.metrics_every,
-        contact_law=st.contact_law, controller_period=st.controller_period,
-        divergence_threshold=st.divergence_threshold,
+        x0=jnp.zeros((b, 6), dtype),
     )
-    out = summarize(traj, st.starts, settling_threshold=st.settling_threshold)
-    if st.trajectories_every:
-        s = st.trajectories_every // st.metrics_every
-        out["traj_x"] = traj.x[:, ::s]
-        out["traj_u"] = traj.u[:, ::s]
-        out["traj_mode"] = traj.mode[:, ::s]
+    out = evaluate(params, gains, reference, segment_starts=st.starts, settling_threshold=st.settling_threshold,
+                   save_every=st.metrics_every, **options)
+    if st.trajectories_every:  # the only path that stores trajectories
+        traj = simulate(params, gains, reference, save_every=st.trajectories_every, **options)
+        out["traj_x"] = traj.x
+        out["traj_u"] = traj.u
+        out["traj_mode"] = traj.mode
     return out
 
 

@@ -37,7 +37,9 @@ import optax
 from ._metrics import cvar
 from ._params import Gains, Params
 from ._signals import paper_reference
-from ._simulate import simulate
+from ._evaluate import evaluate
+from ._simulate import DEFAULT_T_FINAL, Trajectory, simulate
+from ._summary import summarize
 
 __all__ = [
     "GAIN_NAMES",
@@ -213,80 +215,80 @@ def _safe_sqrt(x, eps):
     return jnp.sqrt(x + eps * eps) - eps
 
 
-def _step_direction(y0, ref):
-    """Sign of the last jump of a staircase reference at each sample, (*batch, T).
-
-    The first "jump" is from the initial output ``y0`` (*batch) to ``ref[0]``.
-    """
-    prev = jnp.concatenate([jnp.broadcast_to(y0[..., None], y0.shape + (1,)),
-                            jnp.broadcast_to(ref[:-1], y0.shape + ref[:-1].shape)], axis=-1)
-    jump = ref - prev
-    idx = jnp.arange(ref.shape[-1])
-    last = jax.lax.cummax(jnp.where(jump != 0, idx, -1), axis=jump.ndim - 1)
-    sign_at = jnp.take_along_axis(jnp.sign(jump), jnp.clip(last, 0, None), axis=-1)
-    return jnp.where(last >= 0, sign_at, 0.0)
+LOSS_METRICS = ("rmse", "overshoot_ms", "effort_d", "effort_a", "voltage_excess_ms", "diverged")
+"""The ``jaxsim.METRICS`` keys a tuning loss reads."""
 
 
 def per_plant_loss(
-    traj,
+    metrics,
     *,
+    horizon: Optional[float] = None,
     overshoot_weight: float = 0.0,
     effort_weight: float = 0.0,
     voltage_weight: float = 0.0,
     voltage_limit: Optional[float] = None,
     divergence_penalty: float = 10.0,
 ) -> LossTerms:
-    """Per-plant loss of a trajectory: RMSE plus optional smooth penalties.
+    """Per-plant loss from a run's metrics: RMSE plus optional smooth penalties.
 
     loss = rmse + overshoot_weight * overshoot + effort_weight * effort
            + voltage_weight * voltage
 
-    * rmse: the paper's RMSE over the saved samples (Section 4), [rad].
-    * overshoot: sqrt(mean(max(0, s (theta1 - r))^2)) with s the sign of the last
-      reference jump, i.e. the RMS of the excursion past the reference in the direction
-      of travel [rad] (a safe square root keeps the gradient finite at 0). Meant for
-      staircase references.
-    * effort: mean(V_d^2 + V_a^2) of the applied voltages [V^2].
-    * voltage: mean(max(0, |V| - voltage_limit)^2) summed over both motors [V^2]. The
-      applied voltages are already clipped at ``V_max``, so this is for a limit below
-      the saturation (headroom) or for runs with ``V_max = inf``.
+    with every term from the metric vocabulary (``jaxsim.METRICS``; ``jaxsim.evaluate``
+    streams them, ``jaxsim.summarize`` computes them from a stored trajectory):
 
-    A diverged run (``traj.diverged``) gets ``divergence_penalty`` [rad] and no gradient;
-    its NaN samples are masked with the double-``where`` trick so they do not poison the
-    gradient of the batch.
+    * rmse: the paper's RMSE over the saved samples (Section 4), [rad].
+    * overshoot: sqrt(``overshoot_ms``), the RMS of the excursion past the reference in
+      the direction of its last change [rad] (a safe square root keeps the gradient
+      finite at 0). Meant for staircase references.
+    * effort: (``effort_d`` + ``effort_a``) / horizon, the time mean of V_d^2 + V_a^2
+      [V^2].
+    * voltage: ``voltage_excess_ms``, the mean squared excess of |V| over the
+      ``voltage_limit`` the metrics were computed with [V^2]. The applied voltages are
+      already clipped at ``V_max``, so this is for a limit below the saturation
+      (headroom) or for runs with ``V_max = inf``.
+
+    A diverged run gets ``divergence_penalty`` [rad] and no gradient (the double-``where``
+    trick keeps its masked metrics out of the gradient of the batch).
 
     Args:
-        traj: ``Trajectory`` (x (*batch, T, 6), u (*batch, T, 2), ref (T,)).
+        metrics: dict with the keys ``LOSS_METRICS`` (each (*batch)), or a ``Trajectory``
+            (whose metrics are computed here by ``summarize``, the samples of diverged
+            runs replaced by finite ones first so that their NaN cannot reach a gradient).
+        horizon: the run's length [s] (needed by the effort term; default: the
+            trajectory's last sample time).
         overshoot_weight, effort_weight, voltage_weight: weights [-, rad/V^2, rad/V^2].
-        voltage_limit: [V]; required when ``voltage_weight > 0``.
+        voltage_limit: [V], for a ``Trajectory`` only (a metrics dict carries the limit it
+            was computed with).
         divergence_penalty: loss of a diverged run [rad].
 
     Returns:
         ``LossTerms`` of (*batch) arrays.
     """
-    bad = traj.diverged
-    y = traj.x[..., 0]
-    ref = traj.ref
-    y = jnp.where(bad[..., None], ref, y)
-    u = jnp.where(bad[..., None, None], 0.0, traj.u)
-    e = y - ref
-    rmse = jnp.sqrt(jnp.mean(e * e, axis=-1))
+    if isinstance(metrics, Trajectory):
+        traj = metrics
+        horizon = float(np.asarray(traj.t)[-1]) if horizon is None else horizon
+        bad = traj.diverged
+        x = jnp.where(bad[..., None, None], 0.0, traj.x)
+        x = x.at[..., 0].set(jnp.where(bad[..., None], traj.ref, traj.x[..., 0]))
+        traj = dataclasses.replace(traj, x=x, u=jnp.where(bad[..., None, None], 0.0, traj.u))
+        metrics = summarize(traj, (), voltage_limit=math.inf if voltage_limit is None else voltage_limit)
+    if effort_weight and horizon is None:
+        raise ValueError("effort_weight > 0 needs the horizon [s]")
+    bad = metrics["diverged"]
+    clean = lambda v, safe=0.0: jnp.where(bad, safe, v)  # diverged runs: finite, gradient-free
+    rmse = clean(metrics["rmse"])
     zero = jnp.zeros_like(rmse)
     overshoot = effort = voltage = zero
     loss = rmse
     if overshoot_weight:
-        s = _step_direction(jnp.where(bad, 0.0, traj.x[..., 0, 0]), ref)
-        past = jnp.maximum(0.0, s * e)
-        overshoot = _safe_sqrt(jnp.mean(past * past, axis=-1), 1e-6)
+        overshoot = _safe_sqrt(clean(metrics["overshoot_ms"]), 1e-6)
         loss = loss + overshoot_weight * overshoot
     if effort_weight:
-        effort = jnp.mean(jnp.sum(u * u, axis=-1), axis=-1)
+        effort = clean(metrics["effort_d"] + metrics["effort_a"]) / horizon
         loss = loss + effort_weight * effort
     if voltage_weight:
-        if voltage_limit is None:
-            raise ValueError("voltage_weight > 0 needs a voltage_limit [V]")
-        excess = jnp.maximum(0.0, jnp.abs(u) - voltage_limit)
-        voltage = jnp.mean(jnp.sum(excess * excess, axis=-1), axis=-1)
+        voltage = clean(metrics["voltage_excess_ms"])
         loss = loss + voltage_weight * voltage
     loss = jnp.where(bad, jnp.asarray(divergence_penalty, loss.dtype), loss)
     return LossTerms(loss=loss, rmse=rmse, overshoot=overshoot, effort=effort, voltage=voltage, diverged=bad)
@@ -329,7 +331,8 @@ def make_loss(
         overshoot_weight, effort_weight, voltage_weight, voltage_limit,
             divergence_penalty: see ``per_plant_loss``.
         **sim_kwargs: passed to ``simulate`` (t_final, dt, controller, checkpoint,
-            mode_temperature, save_every, contact_law, x0, ...).
+            mode_temperature, save_every, contact_law, x0, ...). The loss streams its
+            metrics through the run (``jaxsim.evaluate``): no trajectory is stored.
 
     Returns:
         ``loss(arg, params=params) -> (scalar, LossTerms)``; ``params`` may be replaced by
@@ -345,12 +348,17 @@ def make_loss(
     if voltage_weight and voltage_limit is None:
         raise ValueError("voltage_weight > 0 needs a voltage_limit [V]")
     penalties = dict(overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
-                     voltage_limit=voltage_limit, divergence_penalty=divergence_penalty)
+                     divergence_penalty=divergence_penalty)
+    horizon = float(sim_kwargs.get("t_final", DEFAULT_T_FINAL))
+    # The streamed metrics need the reference's segments only for step metrics, which no
+    # loss term reads: none, so a traced reference works too.
+    stream = dict(metrics=LOSS_METRICS, segment_starts=(),
+                  voltage_limit=math.inf if voltage_limit is None else float(voltage_limit))
 
     def loss(arg, params=params):
         gains = gain_map.to_gains(arg) if gain_map is not None else arg
-        traj = simulate(params, gains, reference, **sim_kwargs)
-        terms = per_plant_loss(traj, **penalties)
+        metrics = evaluate(params, gains, reference, **stream, **sim_kwargs)
+        terms = per_plant_loss(metrics, horizon=horizon, **penalties)
         return _aggregate(terms.loss, risk, cvar_alpha), terms
 
     return loss

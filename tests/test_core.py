@@ -14,7 +14,7 @@ import pytest
 
 import jaxsim
 from jaxsim import Gains, Params, simulate
-from jaxsim._simulate import _simulate_jit
+from jaxsim._simulate import _run_jit
 
 P = Params.default()
 G = Gains.default()
@@ -156,10 +156,10 @@ def test_two_dimensional_batch_shape():
 def test_no_retrace_on_new_values():
     kw = dict(t_final=0.5, save_every=5)
     simulate(P, G, **kw)
-    n = _simulate_jit._cache_size()
+    n = _run_jit._cache_size()
     simulate(dataclasses.replace(P, B=jnp.asarray(2e-4), K=jnp.asarray(2e6)), G, **kw)
     simulate(P, Gains(kp=G.kp * 2, ki=G.ki, kd=G.kd, N=jnp.asarray(50.0)), jaxsim.paper_reference(0.5, 0.2), **kw)
-    assert _simulate_jit._cache_size() == n
+    assert _run_jit._cache_size() == n
 
 
 # --- gradients ---------------------------------------------------------------------------

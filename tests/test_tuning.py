@@ -123,7 +123,8 @@ def test_per_plant_loss_terms_against_numpy():
         rmse = np.sqrt(np.mean(e**2))
         direction = np.where(np.arange(t) < 120, 1.0, -1.0)  # sign of the last reference jump
         over = np.sqrt(np.mean(np.maximum(0.0, direction * e) ** 2) + 1e-12) - 1e-6
-        effort = np.mean(np.sum(u[b] ** 2, axis=-1))
+        tt = np.arange(t) * 1e-3
+        effort = (np.trapezoid(u[b, :, 0] ** 2, tt) + np.trapezoid(u[b, :, 1] ** 2, tt)) / tt[-1]
         volt = np.mean(np.sum(np.maximum(0.0, np.abs(u[b]) - 20.0) ** 2, axis=-1))
         np.testing.assert_allclose(terms.rmse[b], rmse, rtol=1e-12)
         np.testing.assert_allclose(terms.overshoot[b], over, rtol=1e-10)
