@@ -1,25 +1,30 @@
 """Every metric of ``summarize``, streamed: accumulators carried through the simulation.
 
-``evaluate`` runs the same closed loop as ``simulate`` but hands each saved sample to
-``MetricsObserver``, which folds it into per-run accumulators: no (batch, T) array is ever
-materialised, so memory is O(batch) and the cost is the simulation's plus a few
-elementwise updates per sample.
+``evaluate`` runs the same closed loop as ``simulate`` but hands the saved samples, a
+few at a time, to ``MetricsObserver``, which folds them into per-run accumulators: no
+(batch, T) array is ever materialised, so memory is O(batch) whatever the horizon.
 
 The numbers are ``summarize``'s, definition for definition (tests/test_evaluate.py checks
 every key against ``summarize(simulate(...))``):
 
-* sums and extrema (RMSE, error bounds, peaks, mode switches, gap entries and time) are
-  running sums / maxima over the samples;
-* the trapezoid integrals add ``0.5 (f_prev + f) (t - t_prev)`` per sample;
+* sums and extrema (RMSE, error bounds, peaks, mode switches, gap entries) are running
+  sums / maxima over the samples; the trapezoid integrals and the time in the gap are
+  sums over the samples times the (uniform) sample spacing, the first and last sample
+  weighted as the rule weights them (the same sums as summarize's up to rounding);
 * the per-segment MATLAB ``stepinfo`` fields follow ``jaxsim._metrics._stepinfo_masked``
-  online, segment by segment (segments are static index ranges of the sample grid):
-  the rise crossings are interpolated when the normalised response first reaches the
-  upper limit and on the last pass below the lower one before it; SettlingMin / Max
-  accumulate from the rise on; the settling time is the interpolated exit after the
-  last sample outside the band (NaN if the segment ends outside it); the transient time
-  uses the band relative to the running peak error, which is exact: the sample that sets
-  the final peak error lies outside its own band, so the last violation of the final
-  band is never earlier than the final peak, after which the running peak is final.
+  online, segment by segment (segments are static index ranges of the sample grid).
+  Each event keeps the sample pair it happens on, and the crossing is interpolated
+  once, when the segment closes: the rise pairs (the first sample at or past the upper
+  limit, the last pass upward through the lower one before it); the settling exit (the
+  pair after the last sample outside the band; NaN if the segment ends outside it); the
+  transient exit, with the band relative to the running peak error, which is exact:
+  the sample that sets the final peak error lies outside its own band, so the last
+  violation of the final band is never earlier than the final peak, after which the
+  running peak is final. Overshoot, undershoot and peak come from the extremes of the
+  response (normalising is monotone), SettlingMin / Max from the extremes after the
+  rise. The rise limits are compared as products, (y - yinit) sign(dy) >= hi |dy|,
+  instead of dividing every sample: the same decisions except within a rounding of
+  the threshold.
 """
 
 from __future__ import annotations
@@ -85,24 +90,19 @@ def segment_tables(n_samples: int, h: float, starts: Sequence[float], dtype) -> 
     return {"segment": seg, "first": first, "last": last, "last_index": last_index}
 
 
-def _pack(d: dict, dtype, order: dict):
-    """Stack per-lane accumulators of any dtype into one (n, *size) array of ``dtype``.
-
-    The loop then carries one buffer whose update XLA fuses into one kernel (a
-    concatenation of elementwise results), instead of one kernel per accumulator:
-    measured (batch 1024, 20 s, float64, all metrics) 1.3x the bare simulation against
-    2.3x unpacked. Counts and flags are exact in the float dtype (counts < 2^24).
-    """
-    return jnp.stack([jnp.asarray(d[k]).astype(dtype) for k in order])
-
-
-def _unpack(a, template: dict) -> dict:
-    return {k: a[i].astype(v.dtype) for i, (k, v) in enumerate(template.items())}
-
-
 @dataclasses.dataclass(frozen=True)
 class MetricsObserver:
-    """Accumulates ``summarize``'s metrics sample by sample (the observer of ``evaluate``).
+    """Accumulates ``summarize``'s metrics block by block (the observer of ``evaluate``).
+
+    The loop hands over blocks of a few saved samples; the block's samples are folded in
+    one after the other by the same per-sample rules, unrolled, so that XLA fuses each
+    accumulator's updates over the block into one vectorised kernel. A block that lies
+    inside one segment (nearly all) takes a path without segment masks. Why this shape,
+    measured on the 2-core Xeon (float64, 1024 runs, 20 s): each accumulator is its own
+    CPU kernel, so updating them once per sample cost about as much as the simulation
+    step itself (~60 kernels per sample); reductions over a block axis cost ~0.7 ns per
+    element, an unrolled chain of 4 elementwise updates ~0.09 ns. Blocks of 4 gave the
+    best run time at the lowest compile time (8 and 16 ran the same, compiling slower).
 
     Attributes:
         starts: segment start times [s] (static).
@@ -111,6 +111,7 @@ class MetricsObserver:
         settling_threshold: the settling band, a fraction of each step.
         rise_limits: (lo, hi) fractions of the step for the rise time.
         voltage_limit: V_lim of ``voltage_excess_ms`` [V].
+        max_block: the longest block [samples].
     """
 
     starts: tuple
@@ -119,185 +120,240 @@ class MetricsObserver:
     settling_threshold: float = 0.02
     rise_limits: tuple = (0.1, 0.9)
     voltage_limit: float = float("inf")
+    max_block: int = 4
 
     def block_length(self, n_saved: int) -> int:
-        return n_saved  # no block-level work: one scan over all samples
-
-    def block(self, state, outs, j0, after):
-        return state, outs
+        # At most one sample longer than the shortest segment: a block then holds parts of
+        # at most two segments, and closes at most one.
+        lengths = [b - a + 1 for a, b in zip(self.first_index, self.last_index) if a >= 0]
+        cap = min([self.max_block] + [n + 1 for n in lengths])
+        return max(d for d in range(1, min(cap, n_saved) + 1) if n_saved % d == 0)
 
     # -- state ------------------------------------------------------------------------
 
-    def _templates(self, shape, dtype):
+    def init(self, z0, n_saved, ref_at, time_at):
+        dtype = z0.dtype
+        shape = z0.shape[1:]
         zero = jnp.zeros(shape, dtype)
         izero = jnp.zeros(shape, jnp.int32)
         false = jnp.zeros(shape, bool)
-        glob = dict(sse=zero, max_err=zero, final_err=zero, switches=izero, entries=izero, gap_time=zero,
-                    pk_vd=zero, pk_va=zero, pk_id=zero, pk_ia=zero, e_d=zero, e_a=zero, f_d=zero, f_a=zero,
-                    over=zero, vex=zero, direction=zero,
-                    prev_mode=izero, pw_d=zero, pw_a=zero, pf_d=zero, pf_a=zero, prev_y=zero, diverged=false)
-        seg = dict(yinit=zero, risen=false, t_hi=zero, t_lo=zero, smin=zero, smax=zero, s_viol=false,
-                   s_any=false, s_exit=zero, m_err=zero, r_viol=false, r_any=false, r_exit=zero, ymax=zero,
-                   ymin=zero, peak=zero, peak_t=zero)
-        return glob, seg
-
-    def init(self, z0, n_saved, ref_at):
-        dtype = z0.dtype
-        shape = z0.shape[1:]
+        zt = jnp.zeros((), dtype)
         n_seg = len(self.starts)
         # Each segment's level: the reference at its last sample (summarize's yfinal).
         yfinal = jnp.stack([ref_at(int(i)) if i >= 0 else jnp.asarray(jnp.nan, dtype)
                             for i in self.last_index]) if n_seg else jnp.zeros((0,), dtype)
-        glob, seg = self._templates(shape, dtype)
-        order = {**glob, **(seg if n_seg else {})}
-        acc = _pack(order, dtype, order)
+        glob = dict(sse=zero, max_err=zero, switches=izero, entries=izero, gap_n=izero, pk_vd=zero, pk_va=zero,
+                    pk_id=zero, pk_ia=zero, s_pd=zero, s_pa=zero, s_fd=zero, s_fa=zero, over=zero, direction=zero,
+                    prev_mode=izero, prev_y=zero, prev_r=zt)
+        if np.isfinite(self.voltage_limit):
+            glob["vex"] = zero
+        seg = dict(yinit=zero, risen=false, lo_j=izero, lo_y0=zero, lo_y1=zero, hi_j=izero, hi_y0=zero, hi_y1=zero,
+                   smin=zero, smax=zero, ymin=zero, ymax=zero, pk=zero, pk_j=izero, s_viol=false, s_j=izero,
+                   s_y0=zero, s_y1=zero, m_err=zero, r_viol=false, r_j=izero, r_y0=zero, r_y1=zero)
         out = jnp.full((len(STEP_FIELDS), n_seg) + shape, jnp.nan, dtype)
-        zero_t = jnp.zeros((), dtype)
-        return dict(acc=acc, prev_t=zero_t, first_t=zero_t, prev_r=zero_t, out=out, yfinal=yfinal)
+        return dict(glob=glob, seg=seg, out=out, yfinal=yfinal, h=time_at(1) - time_at(0))
 
-    def update(self, state, s: Sample):
-        dtype = s.z.dtype
-        glob_t, seg_t = self._templates(s.z.shape[1:], dtype)
-        n_glob = len(glob_t)
-        acc = state["acc"]
-        g = _unpack(acc[:n_glob], glob_t)
-        y = s.z[0]
-        j = s.j
-        t = s.t
-        later = j > 0
-        e = y - s.ref
-        ae = jnp.abs(e)
-        v_d, v_a, i_d, i_a = s.u[0], s.u[1], s.z[4], s.z[5]
-        p_d, p_a, f_d, f_a = jnp.abs(v_d * i_d), jnp.abs(v_a * i_a), v_d * v_d, v_a * v_a
-        in_gap = s.mode == GAP
-        h = t - state["prev_t"]
-        trap = lambda new, old: jnp.where(later, 0.5 * (old + new) * h, 0.0)
-        # The direction of the last change of r (the first from theta1(0) to r(0)).
-        jump = s.ref - jnp.where(later, state["prev_r"], y)
-        direction = jnp.where(jump != 0, jnp.sign(jump), g["direction"])
-        past = jnp.maximum(0.0, direction * e)
-        excess = jnp.maximum(0.0, jnp.abs(s.u) - self.voltage_limit)
-        new_g = dict(
-            sse=g["sse"] + e * e,
-            max_err=jnp.maximum(g["max_err"], ae),
-            final_err=ae,
-            switches=g["switches"] + (later & (s.mode != g["prev_mode"])).astype(jnp.int32),
-            entries=g["entries"] + (later & in_gap & (g["prev_mode"] != GAP)).astype(jnp.int32),
-            gap_time=g["gap_time"] + jnp.where(later & (g["prev_mode"] == GAP), h, 0.0),
-            pk_vd=jnp.maximum(g["pk_vd"], jnp.abs(v_d)), pk_va=jnp.maximum(g["pk_va"], jnp.abs(v_a)),
-            pk_id=jnp.maximum(g["pk_id"], jnp.abs(i_d)), pk_ia=jnp.maximum(g["pk_ia"], jnp.abs(i_a)),
-            e_d=g["e_d"] + trap(p_d, g["pw_d"]), e_a=g["e_a"] + trap(p_a, g["pw_a"]),
-            f_d=g["f_d"] + trap(f_d, g["pf_d"]), f_a=g["f_a"] + trap(f_a, g["pf_a"]),
-            over=g["over"] + past * past, vex=g["vex"] + jnp.sum(excess * excess, axis=0), direction=direction,
-            prev_mode=s.mode, pw_d=p_d, pw_a=p_a, pf_d=f_d, pf_a=f_a, prev_y=y, diverged=s.bad,
-        )
-        new_state = dict(state, prev_t=t, prev_r=s.ref)
-        if not self.starts:
-            return dict(new_state, acc=_pack(new_g, dtype, glob_t)), None
-        c = _unpack(acc[n_glob:], seg_t)
-        first_index = np.asarray(self.first_index)
-        present = first_index >= 0
-        firsts = jnp.asarray(np.where(present, first_index, np.iinfo(np.int32).max), jnp.int32)
-        lasts = jnp.asarray(np.where(present, self.last_index, -1), jnp.int32)
-        seg_of = jnp.sum(j >= firsts) - 1  # the segment whose run of samples j is in
-        k = jnp.maximum(seg_of, 0)
-        inside = (seg_of >= 0) & (j <= lasts[k])
-        opens = inside & (j == firsts[k])
-        closes = inside & (j == lasts[k])
-        start = jnp.asarray(self.starts, t.dtype)[k]
-        yfinal = state["yfinal"][k]
-        t_rel = t - start
-        first_t = jnp.where(opens, t_rel, state["first_t"])
-        new_c = self._segment_update(c, y, g["prev_y"], t_rel, state["prev_t"] - start, yfinal, opens)
-        new_c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), new_c, c)
-        out = jax.lax.cond(closes, lambda o: o.at[:, k].set(self._fields(new_c, first_t, yfinal)), lambda o: o,
-                           state["out"])
-        return dict(new_state, acc=_pack({**new_g, **new_c}, dtype, {**glob_t, **seg_t}), first_t=first_t, out=out), None
-
-    def _segment_update(self, c, y, y_prev, t, t_prev, yfinal, opens):
-        """One sample of the current segment's stepinfo state (``opens``: its first sample)."""
-        lo, hi = self.rise_limits
-        st = self.settling_threshold
-        yinit = jnp.where(opens, y, c["yinit"])
-        dy = yfinal - yinit
-        ok = (dy != 0) & jnp.isfinite(dy)
-        scale = jnp.where(ok, dy, 1.0)
-        ynorm = (y - yinit) / scale
-        ynorm_prev = (y_prev - yinit) / scale
-        # Rise: before the first sample at or past `hi`, each pass below `lo` moves t_lo.
-        was_risen = jnp.where(opens, False, c["risen"])
-        now_risen = ynorm >= hi
-        rises = ~was_risen & now_risen
-        t_lo = jnp.where(opens, t, c["t_lo"])
-        t_lo = jnp.where(~opens & ~was_risen & (ynorm_prev < lo), _crossing(t_prev, t, ynorm_prev, ynorm, lo), t_lo)
-        t_hi = jnp.where(rises, jnp.where(opens, t, _crossing(t_prev, t, ynorm_prev, ynorm, hi)), c["t_hi"])
-        risen = was_risen | now_risen
-        smin = jnp.where(rises, y, jnp.where(risen, jnp.minimum(c["smin"], y), c["smin"]))
-        smax = jnp.where(rises, y, jnp.where(risen, jnp.maximum(c["smax"], y), c["smax"]))
-        # Settling: the exit after the last sample outside the band |y - yfinal| <= st |dy|.
-        err = jnp.abs(y - yfinal)
-        err_prev = y_prev - yfinal
-        tol_s = st * jnp.abs(dy)
-        s_prev = jnp.where(opens, False, c["s_viol"])
-        s_exit = jnp.where(s_prev, _crossing(t_prev, t, y_prev, y, yfinal + jnp.sign(err_prev) * tol_s), c["s_exit"])
-        s_viol = err > tol_s
-        s_any = jnp.where(opens, False, c["s_any"]) | s_viol
-        # Transient: the same with the band relative to the (running) peak error.
-        m_err = jnp.maximum(jnp.where(opens, 0.0, c["m_err"]), err)
-        tol_r = st * m_err
-        r_prev = jnp.where(opens, False, c["r_viol"])
-        r_exit = jnp.where(r_prev, _crossing(t_prev, t, y_prev, y, yfinal + jnp.sign(err_prev) * tol_r), c["r_exit"])
-        r_viol = err > tol_r
-        r_any = jnp.where(opens, False, c["r_any"]) | r_viol
-        # Overshoot, undershoot, peak (first sample of the largest |y - yinit|).
-        ymax = jnp.where(opens, ynorm, jnp.maximum(c["ymax"], ynorm))
-        ymin = jnp.where(opens, ynorm, jnp.minimum(c["ymin"], ynorm))
-        dev = jnp.abs(y - yinit)
-        new_peak = opens | (dev > c["peak"])
-        peak = jnp.where(new_peak, dev, c["peak"])
-        peak_t = jnp.where(new_peak, t, c["peak_t"])
-        return dict(yinit=yinit, risen=risen, t_hi=t_hi, t_lo=t_lo, smin=smin, smax=smax, s_viol=s_viol,
-                    s_any=s_any, s_exit=s_exit, m_err=m_err, r_viol=r_viol, r_any=r_any, r_exit=r_exit, ymax=ymax,
-                    ymin=ymin, peak=peak, peak_t=peak_t)
-
-    def _fields(self, c, first_t, yfinal):
-        """The nine stepinfo fields of the segment that closes, (9, *size)."""
-        nan = jnp.asarray(jnp.nan, c["yinit"].dtype)
-        dy = yfinal - c["yinit"]
-        ok = (dy != 0) & jnp.isfinite(dy)
-        fields = dict(
-            rise_time=jnp.where(c["risen"], c["t_hi"] - c["t_lo"], nan),
-            transient_time=jnp.where(c["r_viol"], nan, jnp.where(c["r_any"], c["r_exit"], first_t)),
-            settling_time=jnp.where(c["s_viol"], nan, jnp.where(c["s_any"], c["s_exit"], first_t)),
-            settling_min=jnp.where(c["risen"], c["smin"], nan),
-            settling_max=jnp.where(c["risen"], c["smax"], nan),
-            overshoot=jnp.maximum(0.0, 100.0 * (c["ymax"] - 1.0)),
-            undershoot=jnp.maximum(0.0, -100.0 * c["ymin"]),
-            peak=c["peak"],
-            peak_time=c["peak_t"],
-        )
-        needs_ok = ("rise_time", "settling_time", "settling_min", "settling_max", "overshoot", "undershoot")
-        return jnp.stack([jnp.where(ok, fields[f], nan) if f in needs_ok else fields[f] for f in STEP_FIELDS])
+    def block(self, state, samples: Sample, after):
+        return self._fold(state, samples), None
 
     def finish(self, state, stacked, last: Sample, t, ref, batch_shape, size):
-        state, _ = self.update(state, last)
-        glob_t, _ = self._templates(last.z.shape[1:], last.z.dtype)
-        g = _unpack(state["acc"][:len(glob_t)], glob_t)
+        state = self._fold(state, last)
+        g = state["glob"]
         n = t.shape[0]
+        h = t[1] - t[0] if n > 1 else jnp.zeros((), t.dtype)
+        z, u, mode = last.z[0], last.u[0], last.mode[0]
+        v_d, v_a, i_d, i_a = u[0], u[1], z[4], z[5]
+        # Trapezoid integrals: h (sum of the samples' values, the first halved) less half
+        # the last sample's value; the time in the gap a left Riemann sum.
+        last_f = (jnp.abs(v_d * i_d), jnp.abs(v_a * i_a), v_d * v_d, v_a * v_a)
+        integ = [h * (g[k] - 0.5 * f) for k, f in zip(("s_pd", "s_pa", "s_fd", "s_fa"), last_f)]
         out = {
-            "rmse": jnp.sqrt(g["sse"] / n), "max_abs_error": g["max_err"], "final_abs_error": g["final_err"],
-            "mode_switches": g["switches"], "gap_entries": g["entries"], "time_in_gap": g["gap_time"],
+            "rmse": jnp.sqrt(g["sse"] / n), "max_abs_error": g["max_err"],
+            "final_abs_error": jnp.abs(z[0] - last.ref[0]),
+            "mode_switches": g["switches"], "gap_entries": g["entries"],
+            "time_in_gap": h * (g["gap_n"] - (mode == GAP)).astype(h.dtype),
             "peak_V_d": g["pk_vd"], "peak_V_a": g["pk_va"], "peak_i_d": g["pk_id"], "peak_i_a": g["pk_ia"],
-            "energy_d": g["e_d"], "energy_a": g["e_a"], "effort_d": g["f_d"], "effort_a": g["f_a"],
-            "overshoot_ms": g["over"] / n, "voltage_excess_ms": g["vex"] / n,
+            "energy_d": integ[0], "energy_a": integ[1], "effort_d": integ[2], "effort_a": integ[3],
+            "overshoot_ms": g["over"] / n,
+            "voltage_excess_ms": g["vex"] / n if "vex" in g else jnp.zeros_like(g["sse"]),
         }
         for k in range(len(self.starts)):
             for i, field in enumerate(STEP_FIELDS):
                 out[f"seg{k}_{field}"] = state["out"][i, k]
-        out = _with_flags(out, g["diverged"], self.starts)
+        out = _with_flags(out, last.bad[0], self.starts)
         if batch_shape:
             out = {k: v.reshape(batch_shape) for k, v in out.items()}
         return out
+
+    # -- folding a block ----------------------------------------------------------------
+
+    def _fold(self, state, s: Sample):
+        n_b = s.j.shape[0]
+        g = state["glob"]
+        y_prev = g["prev_y"]  # the sample before the block
+        for q in range(n_b):  # unrolled: see the class docstring
+            g = self._global(g, s.j[q], s.z[q], s.mode[q], s.u[q], s.ref[q])
+        state = dict(state, glob=g)
+        if not self.starts:
+            return state
+        firsts = np.asarray(self.first_index)
+        present = firsts >= 0
+        firsts = jnp.asarray(np.where(present, firsts, np.iinfo(np.int32).max), jnp.int32)
+        lasts = jnp.asarray(np.where(present, self.last_index, -1), jnp.int32)
+        j = s.j.astype(jnp.int32)
+        seg_of = jnp.sum(j[:, None] >= firsts[None, :], axis=1) - 1  # (B,) segment of each sample
+        k_of = jnp.maximum(seg_of, 0)
+        inside = (seg_of >= 0) & (j <= lasts[k_of])
+        opens = inside & (j == firsts[k_of])
+        closes = inside & (j == lasts[k_of])
+        yfinal = state["yfinal"][k_of]
+        ys = [s.z[q, 0] for q in range(n_b)]
+        prevs = [y_prev] + ys[:-1]
+
+        def inner(args):
+            # Every sample inside one segment that neither opens nor closes here: the
+            # common block, folded without masks.
+            c, out = args
+            for q in range(n_b):
+                c = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], jnp.asarray(False))
+            return c, out
+
+        def boundary(args):
+            c, out = args
+            closed, closed_k, any_closed = c, k_of[0], jnp.asarray(False)
+            for q in range(n_b):
+                new = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], opens[q])
+                c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
+                # At most one segment closes in a block: keep its state as it closes.
+                closed = jax.tree_util.tree_map(lambda a, b: jnp.where(closes[q], a, b), c, closed)
+                closed_k = jnp.where(closes[q], k_of[q], closed_k)
+                any_closed = any_closed | closes[q]
+            fields = self._fields(closed, closed_k, state["yfinal"][closed_k], state["h"], firsts[closed_k])
+            rows = jnp.where(any_closed, fields, out[:, closed_k])
+            return c, out.at[:, closed_k].set(rows)
+
+        plain = jnp.all(inside) & ~jnp.any(opens | closes)
+        c, out = jax.lax.cond(plain, inner, boundary, (state["seg"], state["out"]))
+        return dict(state, seg=c, out=out)
+
+    def _global(self, g, j, z, mode, u, r):
+        """One sample of the run-wide accumulators (minimal state: each is a kernel)."""
+        y = z[0]
+        later = j > 0
+        e = y - r
+        v_d, v_a, i_d, i_a = u[0], u[1], z[4], z[5]
+        w = jnp.where(later, 1.0, 0.5).astype(y.dtype)  # trapezoid weight; the last sample at finish
+        # The direction of the last change of r (the first from theta1(0) to r(0)).
+        jump = r - jnp.where(later, g["prev_r"], y)
+        direction = jnp.where(jump != 0, jnp.sign(jump), g["direction"])
+        past = jnp.maximum(0.0, direction * e)
+        in_gap = mode == GAP
+        new = dict(
+            sse=g["sse"] + e * e,
+            max_err=jnp.maximum(g["max_err"], jnp.abs(e)),
+            switches=g["switches"] + (later & (mode != g["prev_mode"])).astype(jnp.int32),
+            entries=g["entries"] + (later & in_gap & (g["prev_mode"] != GAP)).astype(jnp.int32),
+            gap_n=g["gap_n"] + in_gap.astype(jnp.int32),
+            pk_vd=jnp.maximum(g["pk_vd"], jnp.abs(v_d)), pk_va=jnp.maximum(g["pk_va"], jnp.abs(v_a)),
+            pk_id=jnp.maximum(g["pk_id"], jnp.abs(i_d)), pk_ia=jnp.maximum(g["pk_ia"], jnp.abs(i_a)),
+            s_pd=g["s_pd"] + w * jnp.abs(v_d * i_d), s_pa=g["s_pa"] + w * jnp.abs(v_a * i_a),
+            s_fd=g["s_fd"] + w * (v_d * v_d), s_fa=g["s_fa"] + w * (v_a * v_a),
+            over=g["over"] + past * past, direction=direction, prev_mode=mode, prev_y=y, prev_r=r,
+        )
+        if "vex" in g:
+            excess = jnp.maximum(0.0, jnp.abs(u) - self.voltage_limit)
+            new["vex"] = g["vex"] + jnp.sum(excess * excess, axis=0)
+        return new
+
+    def _segment_update(self, c, y, y_prev, j, yfinal, opens):
+        """One sample j of the current segment's stepinfo state (``opens``: its first sample).
+
+        The online form of ``jaxsim._metrics._stepinfo_masked`` (see the module docstring).
+        Events keep the sample pair they happen on (its index and the two values), and the
+        crossings are interpolated once, when the segment closes (``_fields``).
+        """
+        lo, hi = self.rise_limits
+        st = self.settling_threshold
+        yinit = jnp.where(opens, y, c["yinit"])
+        dy = yfinal - yinit
+        ady = jnp.abs(dy)
+        sgn = jnp.sign(dy)
+        # The normalised response (y - yinit) / dy against the rise limits, as products.
+        up = (y - yinit) * sgn >= hi * ady
+        below_prev = (y_prev - yinit) * sgn < lo * ady
+        none = jnp.full_like(c["lo_j"], -1)
+        was_risen = ~opens & c["risen"]
+        rises = ~was_risen & up
+        lo_pair = ~opens & ~was_risen & below_prev  # the pair (j - 1, j) passes `lo` upward
+        lo_j = jnp.where(lo_pair, j, jnp.where(opens, none, c["lo_j"]))
+        hi_j = jnp.where(rises, j, jnp.where(opens, none, c["hi_j"]))
+        risen = was_risen | up
+        smin = jnp.where(rises, y, jnp.where(risen, jnp.minimum(c["smin"], y), c["smin"]))
+        smax = jnp.where(rises, y, jnp.where(risen, jnp.maximum(c["smax"], y), c["smax"]))
+        ymin = jnp.where(opens, y, jnp.minimum(c["ymin"], y))
+        ymax = jnp.where(opens, y, jnp.maximum(c["ymax"], y))
+        dev = jnp.abs(y - yinit)
+        new_peak = opens | (dev > c["pk"])
+        # Settling: the pair after the last sample outside |y - yfinal| <= st |dy|.
+        err = jnp.abs(y - yfinal)
+        s_prev = ~opens & c["s_viol"]
+        s_j = jnp.where(s_prev, j, jnp.where(opens, none, c["s_j"]))
+        # Transient: the same with the band relative to the running peak error.
+        m_err = jnp.maximum(jnp.where(opens, 0.0, c["m_err"]), err)
+        r_prev = ~opens & c["r_viol"]
+        r_j = jnp.where(r_prev, j, jnp.where(opens, none, c["r_j"]))
+        keep = lambda ev, a, b: jnp.where(ev, a, b)
+        return dict(
+            yinit=yinit, risen=risen,
+            lo_j=lo_j, lo_y0=keep(lo_pair, y_prev, c["lo_y0"]), lo_y1=keep(lo_pair, y, c["lo_y1"]),
+            hi_j=hi_j, hi_y0=keep(rises, y_prev, c["hi_y0"]), hi_y1=keep(rises, y, c["hi_y1"]),
+            smin=smin, smax=smax, ymin=ymin, ymax=ymax,
+            pk=jnp.where(new_peak, dev, c["pk"]), pk_j=jnp.where(new_peak, j, c["pk_j"]),
+            s_viol=~(err <= st * ady), s_j=s_j, s_y0=keep(s_prev, y_prev, c["s_y0"]), s_y1=keep(s_prev, y, c["s_y1"]),
+            m_err=m_err, r_viol=~(err <= st * m_err), r_j=r_j, r_y0=keep(r_prev, y_prev, c["r_y0"]),
+            r_y1=keep(r_prev, y, c["r_y1"]),
+        )
+
+    def _fields(self, c, k, yfinal, h, first):
+        """The nine stepinfo fields of the segment k that closes, (9, *size)."""
+        nan = jnp.asarray(jnp.nan, c["yinit"].dtype)
+        start = jnp.asarray(self.starts, h.dtype)[k]
+        time = lambda jj: jj * h - start  # sample j's time from the segment start, as sampled
+        lo, hi = self.rise_limits
+        st = self.settling_threshold
+        yinit = c["yinit"]
+        dy = yfinal - yinit
+        ok = (dy != 0) & jnp.isfinite(dy)
+        scale = jnp.where(ok, dy, 1.0)
+        norm = lambda v: (v - yinit) / scale
+        t_first = time(first)
+        t_hi = jnp.where(c["hi_j"] == first, t_first,
+                         _crossing(time(c["hi_j"] - 1), time(c["hi_j"]), norm(c["hi_y0"]), norm(c["hi_y1"]), hi))
+        t_lo = jnp.where(c["lo_j"] < 0, t_first,
+                         _crossing(time(c["lo_j"] - 1), time(c["lo_j"]), norm(c["lo_y0"]), norm(c["lo_y1"]), lo))
+
+        def exit_time(jj, y0, y1, tol):
+            return _crossing(time(jj - 1), time(jj), y0, y1, yfinal + jnp.sign(y0 - yfinal) * tol)
+
+        settle = jnp.where(c["s_viol"], nan, jnp.where(c["s_j"] >= 0, exit_time(c["s_j"], c["s_y0"], c["s_y1"],
+                                                                                   st * jnp.abs(dy)), t_first))
+        transient = jnp.where(c["r_viol"], nan, jnp.where(c["r_j"] >= 0, exit_time(c["r_j"], c["r_y0"], c["r_y1"],
+                                                                                      st * c["m_err"]), t_first))
+        # The normalised extremes are the extremes of y, mapped (monotone in y).
+        y_hi, y_lo = jnp.where(scale > 0, c["ymax"], c["ymin"]), jnp.where(scale > 0, c["ymin"], c["ymax"])
+        fields = dict(
+            rise_time=jnp.where(c["risen"], t_hi - t_lo, nan),
+            transient_time=transient,
+            settling_time=settle,
+            settling_min=jnp.where(c["risen"], c["smin"], nan),
+            settling_max=jnp.where(c["risen"], c["smax"], nan),
+            overshoot=jnp.maximum(0.0, 100.0 * (norm(y_hi) - 1.0)),
+            undershoot=jnp.maximum(0.0, -100.0 * norm(y_lo)),
+            peak=c["pk"],
+            peak_time=time(c["pk_j"]),
+        )
+        needs_ok = ("rise_time", "settling_time", "settling_min", "settling_max", "overshoot", "undershoot")
+        return jnp.stack([jnp.where(ok, fields[f], nan) if f in needs_ok else fields[f] for f in STEP_FIELDS])
 
 
 def evaluate(

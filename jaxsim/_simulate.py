@@ -278,18 +278,18 @@ def _segment_length(n: int) -> int:
 
 
 class Sample(NamedTuple):
-    """What an observer sees at saved sample j (batch on the minor axis, ``size`` lanes).
+    """What an observer sees of a block of B saved samples (batch on the minor axis).
 
     Attributes:
-        j: sample index (int32 scalar), t = j * save_every * dt.
-        t: sample time [s] (scalar).
-        z: (8, size) closed-loop state [x (6), q, xf]; a diverged run's state is frozen at
+        j: (B,) sample indices, t = j * save_every * dt.
+        t: (B,) sample times [s].
+        z: (B, 8, size) closed-loop state [x (6), q, xf]; a diverged run's state is frozen at
             its last finite value (the trajectory reports NaN there, the metrics are masked:
             finite values keep gradients of the other runs free of NaN).
-        mode: (size,) contact mode p at z (hard, Algorithm 1).
-        u: (2, size) voltages acting from t on [V] (after saturation).
-        bad: (size,) the run has diverged (at or before this sample).
-        ref: the reference acting from t on [rad] (scalar).
+        mode: (B, size) contact mode p at z (hard, Algorithm 1).
+        u: (B, 2, size) voltages acting from t on [V] (after saturation).
+        bad: (B, size) the run has diverged (at or before this sample).
+        ref: (B,) the reference acting from t on [rad].
     """
 
     j: jax.Array
@@ -324,7 +324,7 @@ class TrajectoryObserver:
         # float64 is 2.6 MB, the order of the L2 cache.
         return max(d for d in range(1, min(32, n_saved) + 1) if n_saved % d == 0)
 
-    def init(self, z0, n_saved, ref_at):
+    def init(self, z0, n_saved, ref_at, time_at):
         if not self.buffered:
             return ()
         size = z0.shape[1:]
@@ -335,16 +335,16 @@ class TrajectoryObserver:
     def _masked(sample: Sample):
         # A diverged run reads NaN from its divergence on.
         nan = jnp.asarray(jnp.nan, sample.z.dtype)
-        return jnp.where(sample.bad, nan, sample.z), sample.mode, jnp.where(sample.bad, nan, sample.u)
+        bad = sample.bad[:, None]
+        return jnp.where(bad, nan, sample.z), sample.mode, jnp.where(bad, nan, sample.u)
 
-    def update(self, state, sample: Sample):
-        return state, self._masked(sample)
-
-    def block(self, state, outs, j0, after: Sample):
+    def block(self, state, samples: Sample, after: Sample):
+        outs = self._masked(samples)
         if not self.buffered:
             return state, outs
         # The block's samples and the one after it, (block + 1, ...), batch moved first.
-        z, mode, u = (jnp.concatenate([a, b[None]]) for a, b in zip(outs, self._masked(after)))
+        z, mode, u = (jnp.concatenate([a, b]) for a, b in zip(outs, self._masked(after)))
+        j0 = samples.j[0]
         lead = (0,) * (z.ndim - 2)
         minor = lambda a: jnp.moveaxis(a, (0, 1), (-2, -1)) if a.ndim > 2 else a  # (*size, block + 1, C)
         xs, cs, us, ms = state
@@ -363,7 +363,7 @@ class TrajectoryObserver:
                 xs, cs, us = (a.reshape(batch_shape + a.shape[-2:]) for a in (xs, cs, us))
                 ms = ms.reshape(batch_shape + ms.shape[-1:])
         else:
-            zs, ms, us = (jnp.concatenate([a, b[None]]) for a, b in zip(stacked, self._masked(last)))
+            zs, ms, us = (jnp.concatenate([a, b]) for a, b in zip(stacked, self._masked(last)))
 
             def to_major(a):
                 # (T, C, size) -> (*batch, T, C); (T, size) -> (*batch, T).
@@ -374,7 +374,7 @@ class TrajectoryObserver:
 
             zs, ms, us = to_major(zs), to_major(ms), to_major(us)
             xs, cs = zs[..., :6], zs[..., 6:]
-        diverged = last.bad.reshape(batch_shape) if batch_shape else last.bad
+        diverged = last.bad[0].reshape(batch_shape) if batch_shape else last.bad[0]
         return Trajectory(t=t, x=xs, mode=ms, u=us, ref=ref, controller_state=cs, diverged=diverged)
 
 
@@ -428,58 +428,54 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
         return jnp.concatenate([dx, jnp.zeros_like(z[6:])]), p
 
     def one_step(carry, k):
-        """Step k -> k + 1. Also returns the mode and voltages at step k's start, which the
-        first stage evaluates anyway: a saved sample records them without recomputing."""
+        """Step k -> k + 1 of the closed loop."""
         # r_step = ref_from(t_k) travels in the carry (computed at the end of the previous
         # step): computed here, XLA fuses it into every stage kernel and LLVM no longer
         # vectorises the rows that read the error (benchmarks/results/proposed_core.diff).
         z, u_held, bad, r_step = carry
         t_k = k * dt
         if sample_every is None:
-            f = lambda t, y: closed_loop(t, y, r_step)[0]
-            k1, (p, u) = closed_loop(t_k, z, r_step)
-            z_new = step(f, t_k, z, dt, k1=k1)
+            z_new = step(lambda t, y: closed_loop(t, y, r_step)[0], t_k, z, dt)
         else:
             is_sample = k % sample_every == 0
             _, u_new, dq, dxf, _ = control(z, r_step)
-            u = jnp.where(is_sample, u_new, u_held)
-            u_held = u
+            u_held = jnp.where(is_sample, u_new, u_held)
             ts = sample_every * dt
             ctrl = jnp.where(is_sample, z[6:] + ts * jnp.stack([dq, dxf]), z[6:])
-            f = lambda t, y: plant_only(t, y, u)[0]
-            k1, p = plant_only(t_k, z, u)
-            z_new = step(f, t_k, z, dt, k1=k1)
+            z_new = step(lambda t, y: plant_only(t, y, u_held)[0], t_k, z, dt)
             z_new = jnp.concatenate([z_new[:6], ctrl])
         bad_new = bad | jnp.any(~(jnp.abs(z_new) < threshold), axis=0)
         z_new = jnp.where(bad_new, z, z_new)
-        sample = (z, p, u, bad, r_step)
-        return (z_new, u_held, bad_new, ref_from((k + 1) * dt)), sample
+        return z_new, u_held, bad_new, ref_from((k + 1) * dt)
 
     step_fn = jax.checkpoint(one_step) if checkpoint else one_step
 
-    def sample_at(carry, j):
-        """Saved sample j from the carry at its step k = j * save_every, as one_step reports it."""
-        z, u_held, bad, r = carry
-        k = j * save_every
-        t_k = k * dt
-        if sample_every is None:
-            _, (p, u) = closed_loop(t_k, z, r)
-        else:
-            u = jnp.where(k % sample_every == 0, control(z, r)[1], u_held)
-            p = plant_only(t_k, z, u)[1]
-        # The sample time as Trajectory.t computes it (j * (save_every * dt)), bit for bit.
-        return Sample(jnp.asarray(j), j * (save_every * dt), z, p, u, bad, r)
+    def expand(records, j):
+        """The saved samples j (B,) from their step-start carries: mode and voltages.
 
-    def chunk(state, j):
-        # Saved sample j is the start of step k0 = j * save_every: its first step is peeled
-        # so that its stage-1 evaluation provides the sample.
-        carry, obs = state
-        k0 = j * save_every
-        carry, (z, p, u, bad, r) = step_fn(carry, k0)
-        if save_every > 1:
-            carry, _ = jax.lax.scan(lambda c, k: (step_fn(c, k)[0], None), carry, k0 + 1 + jnp.arange(save_every - 1))
-        obs, out = observer.update(obs, Sample(j, j * (save_every * dt), z, p, u, bad, r))
-        return (carry, obs), out
+        Recomputed here for a whole block at once, vectorised over (B, batch), rather than
+        taken out of each step's first stage: a step whose intermediate results leave it
+        splits into several times more CPU kernels (measured: 55 per step against 12).
+        """
+        z, u_held, bad, r = records  # (B, 8, *size), (B, 2, *size), (B, *size), (B,)
+        lanes = (1,) * (z.ndim - 2)
+        zt = jnp.moveaxis(z, 1, 0)  # (8, B, *size): elementwise functions broadcast over B
+        r_b = r.reshape(r.shape + lanes)
+        k = j * save_every
+        p, u, _, _, _ = control(zt, r_b)
+        if sample_every is not None:
+            is_sample = (k % sample_every == 0).reshape(k.shape + lanes)
+            u = jnp.where(is_sample, u, jnp.moveaxis(u_held, 1, 0))
+        # Sample times as Trajectory.t computes them (j * (save_every * dt)), bit for bit.
+        return Sample(j, j * (save_every * dt), z, p, jnp.moveaxis(u, 0, 1), bad, r)
+
+    def chunk(carry, j):
+        # Saved sample j is the state at the start of step j * save_every.
+        record = carry
+        if save_every == 1:  # no loop of one step: a nested while costs per step
+            return step_fn(carry, j), record
+        carry, _ = jax.lax.scan(lambda c, k: (step_fn(c, k), None), carry, j * save_every + jnp.arange(save_every))
+        return carry, record
 
     # Samples 0 .. n_saved - 1 run in blocks of `block` samples, which the observer folds
     # into its state whole (vectorised over the block, once per block instead of once per
@@ -489,14 +485,15 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
     block = observer.block_length(n_saved)
     n_blocks = n_saved // block
     per_segment = _segment_length(n_blocks) if checkpoint else n_blocks
+    one = lambda carry, j: expand(jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], carry), jnp.asarray([j]))
 
     def run_block(state, j0):
-        state, outs = jax.lax.scan(chunk, state, j0 + jnp.arange(block))
         carry, obs = state
+        carry, records = jax.lax.scan(chunk, carry, j0 + jnp.arange(block))
         # The sample after the block (the next block's first, or the last one of the run),
         # for observers that write it in place here: written again by the next block with
         # the same value, and dropped by the compiler where no observer reads it.
-        obs, outs = observer.block(obs, outs, j0, sample_at(carry, j0 + block))
+        obs, outs = observer.block(obs, expand(records, j0 + jnp.arange(block)), one(carry, j0 + block))
         return (carry, obs), outs
 
     def run_segment(state, j0s):
@@ -506,12 +503,13 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
         run_segment = jax.checkpoint(run_segment)
     u0 = jnp.zeros((2,) + z0.shape[1:], z0.dtype)
     carry0 = (z0, u0, jnp.zeros(z0.shape[1:], bool), ref_from(jnp.zeros((), dt.dtype)))
-    state0 = (carry0, observer.init(z0, n_saved + 1, lambda j: ref_from(j * (save_every * dt))))
+    state0 = (carry0, observer.init(z0, n_saved + 1, lambda j: ref_from(j * (save_every * dt)),
+                                    lambda j: j * (save_every * dt)))
     starts = (jnp.arange(n_blocks) * block).reshape(n_blocks // per_segment, per_segment)
     (carry, obs), outs = jax.lax.scan(run_segment, state0, starts)
     outs = jax.tree_util.tree_map(lambda a: a.reshape((n_saved,) + a.shape[3:]), outs)
-    # The last sample (t = t_final) has no step after it: its mode and voltages once more.
-    last = sample_at(carry, n_saved)
+    # The last sample (t = t_final) has no step after it.
+    last = one(carry, n_saved)
     t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
     ref = jax.vmap(ref_from)(t)
     return observer.finish(obs, outs, last, t, ref, batch_shape, size)
