@@ -236,18 +236,25 @@ def metric_names(spec: Sweep) -> list[str]:
 
 
 def _parse_shard(shard) -> tuple[int, int] | None:
+    """A shard as ``(i, N)`` with ``0 <= i < N``, from ``"i/N"`` or a pair of ints; None stays None."""
+    import re
+
+    from ._sweep_spec import _is_int
+
     if shard is None:
         return None
     if isinstance(shard, str):
-        try:
-            i, n = (int(v) for v in shard.split("/"))
-        except ValueError:
-            raise ValueError(f"shard must look like I/N (e.g. 0/4), got {shard!r}") from None
+        m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", shard, re.ASCII)
+        if m is None:
+            raise ValueError(f"shard must look like I/N with integers 0 <= I < N (e.g. 0/4), got {shard!r}")
+        i, n = int(m.group(1)), int(m.group(2))
+    elif isinstance(shard, (tuple, list)) and len(shard) == 2 and all(_is_int(v) for v in shard):
+        i, n = int(shard[0]), int(shard[1])
     else:
-        i, n = shard
+        raise ValueError(f"shard must be 'I/N' or a pair of integers (I, N), got {shard!r}")
     if not (n >= 1 and 0 <= i < n):
-        raise ValueError(f"shard index must satisfy 0 <= i < N, got {i}/{n}")
-    return int(i), int(n)
+        raise ValueError(f"shard index must satisfy 0 <= I < N, got {i}/{n}")
+    return i, n
 
 
 def run_sweep(
@@ -265,21 +272,29 @@ def run_sweep(
 ) -> SweepResult | None:
     """Run a sweep in chunks; resumable when ``out_dir`` is given.
 
+    Everything is checked before any compute: the definition, its resolved base point and
+    every sample row, the options, and the directory (see ``jaxsim._sweep_store``).
+
     Args:
-        spec: the sweep definition (validated and sampled completely before any compute).
+        spec: the sweep definition.
         out_dir: directory for ``sweep.json``, ``chunks/``, ``results.npz`` and
-            ``results.csv``. Existing chunks of the same sweep are kept (resume); a
-            directory of a different sweep is refused. None: run in memory.
+            ``results.csv``: a new or empty one, or one jaxsim created for this same
+            sweep (resumed: its verified chunks are kept). Any other non-empty
+            directory, one of another sweep (the refusal says what changed) and one a
+            running sweep holds are refused. It is locked for the whole run. None: run
+            in memory.
         chunk_size: samples per chunk (a multiple of 16); default from ``memory_budget``.
             A resumed sweep keeps its stored chunk size.
-        memory_budget: bytes one chunk may use (estimate: :func:`bytes_per_sample`).
+        memory_budget: bytes one chunk may use (estimate: :func:`bytes_per_sample`), > 0.
         devices: JAX devices to shard each chunk over (default all local devices).
         shard: ``(i, N)`` or ``"i/N"``: compute only chunks ``j`` with ``j % N == i``
             (one of N machines); the merge of all N directories equals one run
             (:func:`merge_shards`).
-        max_chunks: stop after computing this many chunks (for tests and time boxing).
+        max_chunks: stop after computing this many chunks (an int >= 1; for tests and
+            time boxing).
         trajectories_every: also keep the trajectories every k steps (a multiple of
-            ``spec.metrics_every``), written to ``trajectories.npz``.
+            ``spec.metrics_every``), written to ``trajectories.npz``. Part of the
+            directory's fingerprint: a resume must pass the same value.
         progress: print a progress line to stderr (default: when stderr is a terminal or
             the sweep has more than one chunk).
         on_chunk: called as ``on_chunk(j, arrays)`` after chunk ``j`` is computed (and
@@ -288,59 +303,68 @@ def run_sweep(
     Returns:
         The :class:`SweepResult` when every chunk is done, else None (an interrupted,
         time-boxed or sharded run; rerun or merge to finish).
+
+    Raises:
+        ValueError: an invalid definition or option, or a directory that is refused.
+        OSError: ``out_dir`` cannot be created or written.
     """
+    import contextlib
+
     import jax
 
-    table = sample_table(spec)  # validates: errors surface before any compute
-    if trajectories_every is not None and (trajectories_every < 1 or trajectories_every % spec.metrics_every
-                                           or spec.n_steps % trajectories_every):
-        raise ValueError(f"trajectories_every must be a multiple of metrics_every ({spec.metrics_every}) "
-                         f"dividing the {spec.n_steps} steps, got {trajectories_every}")
-    if chunk_size is not None and (chunk_size < 1 or chunk_size % LANES):
-        raise ValueError(f"chunk_size must be a positive multiple of {LANES}, got {chunk_size}")
+    from ._sweep_spec import check_run_options
+
+    table = sample_table(spec)  # validates the definition and every row: errors surface before any compute
+    check_run_options(spec, chunk_size=chunk_size, trajectories_every=trajectories_every, max_chunks=max_chunks,
+                      memory_budget=memory_budget, lanes=LANES)
     sh = _parse_shard(shard)
     if sh is not None and out_dir is None:
         raise ValueError("a sharded run needs out_dir (its chunks are merged later)")
     _check_dtype(spec)
     devices = tuple(jax.devices() if devices is None else devices)
     default = lambda: auto_chunk_size(spec, memory_budget, len(devices), trajectories_every)
-    size = open_out_dir(out_dir, spec, chunk_size, default) if out_dir else (chunk_size or default())
-    meta = metadata(spec, size)
-    plan = chunk_plan(spec, size)
-    mine = [j for j in range(len(plan)) if sh is None or j % sh[1] == sh[0]]
-    held: dict[int, dict[str, np.ndarray]] = {}
-    todo = []
-    for j in mine:
-        got = read_chunk(out_dir, j) if out_dir else None
-        if got is not None and trajectories_every and "traj_x" not in got:
-            got = None  # trajectories were asked for now but not then
-        if got is None:
-            todo.append(j)
-        elif sh is None:
-            held[j] = got
-    done_rows = sum(plan[j][1] - plan[j][0] for j in mine if j not in todo)
-    total_rows = sum(plan[j][1] - plan[j][0] for j in mine)
-    if progress is None:
-        progress = sys.stderr.isatty() or len(todo) > 1
-    bar = Progress(total_rows, done_rows, label=spec.name, enabled=progress)
-    computed = 0
-    for j in todo:
-        if max_chunks is not None and computed >= max_chunks:
-            break
-        start, stop = plan[j]
-        arrays = compute_chunk(spec, table, start, stop, devices=devices, chunk_size=size,
-                               trajectories_every=trajectories_every)
-        if out_dir:
-            write_chunk(out_dir, j, arrays)
-        if sh is None:
-            held[j] = arrays
-        computed += 1
-        bar.update(stop - start, failed=int(np.sum(arrays["failed"])))
-        if on_chunk is not None:
-            on_chunk(j, arrays)
-    if sh is not None or len(held) < len(plan):
-        return None
-    return finish(out_dir, spec, meta, [held[j] for j in range(len(plan))], trajectories_every)
+    if out_dir is None:
+        store = contextlib.nullcontext(None)
+    else:
+        store = open_out_dir(out_dir, spec, trajectories_every=trajectories_every, chunk_size=chunk_size,
+                             default_size=default)
+    # The directory stays locked until this block is left, whether by return, error or Ctrl-C.
+    with store as sd:
+        size = sd.chunk_size if sd is not None else (chunk_size or default())
+        meta = sd.meta if sd is not None else metadata(spec, size, trajectories_every)
+        plan = chunk_plan(spec, size)
+        mine = [j for j in range(len(plan)) if sh is None or j % sh[1] == sh[0]]
+        held: dict[int, dict[str, np.ndarray]] = {}
+        todo = []
+        for j in mine:
+            got = sd.read(j, plan[j]) if sd is not None else None  # a chunk that does not verify: notice, recompute
+            if got is None:
+                todo.append(j)
+            elif sh is None:
+                held[j] = got
+        done_rows = sum(plan[j][1] - plan[j][0] for j in mine if j not in todo)
+        total_rows = sum(plan[j][1] - plan[j][0] for j in mine)
+        if progress is None:
+            progress = sys.stderr.isatty() or len(todo) > 1
+        bar = Progress(total_rows, done_rows, label=spec.name, enabled=progress)
+        computed = 0
+        for j in todo:
+            if max_chunks is not None and computed >= max_chunks:
+                break
+            start, stop = plan[j]
+            arrays = compute_chunk(spec, table, start, stop, devices=devices, chunk_size=size,
+                                   trajectories_every=trajectories_every)
+            if sd is not None:
+                sd.write(j, arrays)
+            if sh is None:
+                held[j] = arrays
+            computed += 1
+            bar.update(stop - start, failed=int(np.sum(arrays["failed"])))
+            if on_chunk is not None:
+                on_chunk(j, arrays)
+        if sh is not None or len(held) < len(plan):
+            return None
+        return finish(out_dir, spec, meta, [held[j] for j in range(len(plan))], trajectories_every)
 
 
 # --------------------------------------------------------------------------------------
@@ -349,16 +373,23 @@ def run_sweep(
 
 
 def _dask_task(spec_dict: dict, chunk_size: int, chunks: list[tuple[int, int, int]],
-               trajectories_every: int | None) -> list[tuple[int, dict[str, np.ndarray]]]:
-    """Compute a list of ``(j, start, stop)`` chunks in a worker process (Dask task)."""
+               trajectories_every: int | None) -> tuple[str, list[tuple[int, dict[str, np.ndarray]]]]:
+    """Compute a list of ``(j, start, stop)`` chunks in a worker process (Dask task).
+
+    Returns:
+        ``(fingerprint, [(j, arrays), ...])``: the sweep's fingerprint as this worker
+        computes it (its jaxsim and JAX versions included), so the driver can refuse
+        chunks from a different installation.
+    """
     import jax
 
     spec = Sweep.from_dict(spec_dict)
     if spec.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     table = sample_table(spec)
-    return [(j, compute_chunk(spec, table, a, b, chunk_size=chunk_size, trajectories_every=trajectories_every))
-            for j, a, b in chunks]
+    fingerprint = spec.fingerprint(trajectories_every)
+    return fingerprint, [(j, compute_chunk(spec, table, a, b, chunk_size=chunk_size,
+                                           trajectories_every=trajectories_every)) for j, a, b in chunks]
 
 
 def run_dask(spec: Sweep, out_dir: str, *, n_shards: int = 2, client: Any = None, chunk_size: int | None = None,
@@ -366,14 +397,16 @@ def run_dask(spec: Sweep, out_dir: str, *, n_shards: int = 2, client: Any = None
              progress: bool | None = None) -> SweepResult:
     """Run a sweep as ``n_shards`` Dask tasks (one per shard of the chunk plan).
 
-    The driver writes each shard's chunks into ``out_dir`` as its task finishes, so an
-    interrupted distributed sweep resumes like a local one, and the result equals a
-    single local run. Needs ``dask.distributed`` (the ``distributed`` extra).
+    The driver holds ``out_dir``'s lock for the whole run and writes each shard's chunks
+    into it as its task finishes, so an interrupted distributed sweep resumes like a
+    local one, and the result equals a single local run. Needs ``dask.distributed`` (the
+    ``distributed`` extra).
 
     Args:
         spec: the sweep.
-        out_dir: the result directory (on the driver; workers need no shared disk).
-        n_shards: number of tasks; the pending chunks are dealt round-robin.
+        out_dir: the result directory (on the driver; workers need no shared disk), as
+            :func:`run_sweep`'s.
+        n_shards: number of tasks (an int >= 1); the pending chunks are dealt round-robin.
         client: a ``distributed.Client`` (e.g. of a multi-machine cluster); default a
             ``LocalCluster`` with ``n_shards`` single-threaded worker processes.
         chunk_size, memory_budget, trajectories_every, progress: as :func:`run_sweep`
@@ -381,36 +414,51 @@ def run_dask(spec: Sweep, out_dir: str, *, n_shards: int = 2, client: Any = None
 
     Returns:
         The :class:`SweepResult`.
+
+    Raises:
+        ValueError: as :func:`run_sweep`; also when a worker computes the sweep under
+            another fingerprint (another jaxsim or JAX version): its chunks are not used.
     """
+    from ._sweep_spec import _is_int, check_run_options
+    from ._sweep_store import merge_into
+
+    sample_table(spec)  # validates before anything starts
+    check_run_options(spec, chunk_size=chunk_size, trajectories_every=trajectories_every,
+                      memory_budget=memory_budget, lanes=LANES)
+    if not (_is_int(n_shards) and n_shards >= 1):
+        raise ValueError(f"n_shards must be an integer >= 1, got {n_shards!r}")
     try:
         from distributed import Client, LocalCluster, as_completed
     except ImportError as err:
         raise ImportError("run_dask needs dask.distributed: pip install 'jaxsim-backlash[distributed]'") from err
-    sample_table(spec)  # validates before anything starts
-    if chunk_size is not None and (chunk_size < 1 or chunk_size % LANES):
-        raise ValueError(f"chunk_size must be a positive multiple of {LANES}, got {chunk_size}")
-    size = open_out_dir(out_dir, spec, chunk_size,
-                         lambda: auto_chunk_size(spec, memory_budget, 1, trajectories_every))
-    plan = chunk_plan(spec, size)
-    todo = [j for j in range(len(plan)) if read_chunk(out_dir, j) is None]
-    shards = [[(j, *plan[j]) for j in todo[i::n_shards]] for i in range(n_shards)]
-    shards = [s for s in shards if s]
-    own = client is None
-    if own:
-        cluster = LocalCluster(n_workers=max(1, len(shards)), threads_per_worker=1, processes=True,
-                               dashboard_address=None)
-        client = Client(cluster)
-    bar = Progress(spec.n_samples, spec.n_samples - sum(plan[j][1] - plan[j][0] for j in todo), label=spec.name,
-                   enabled=sys.stderr.isatty() if progress is None else progress, min_interval=0.0)
-    try:
-        futures = [client.submit(_dask_task, spec.to_dict(), size, s, trajectories_every, pure=False)
-                   for s in shards]
-        for fut in as_completed(futures):
-            for j, arrays in fut.result():
-                write_chunk(out_dir, j, arrays)
-                bar.update(len(arrays["sample"]), failed=int(np.sum(arrays["failed"])))
-    finally:
+    with open_out_dir(out_dir, spec, trajectories_every=trajectories_every, chunk_size=chunk_size,
+                      default_size=lambda: auto_chunk_size(spec, memory_budget, 1, trajectories_every)) as sd:
+        size = sd.chunk_size
+        plan = chunk_plan(spec, size)
+        todo = [j for j in range(len(plan)) if sd.read(j, plan[j]) is None]
+        shards = [[(j, *plan[j]) for j in todo[i::n_shards]] for i in range(n_shards)]
+        shards = [s for s in shards if s]
+        own = client is None and bool(shards)
         if own:
-            client.close()
-            cluster.close()
-    return merge_shards(spec, out_dir, trajectories_every=trajectories_every)
+            cluster = LocalCluster(n_workers=max(1, len(shards)), threads_per_worker=1, processes=True,
+                                   dashboard_address=None)
+            client = Client(cluster)
+        bar = Progress(spec.n_samples, spec.n_samples - sum(plan[j][1] - plan[j][0] for j in todo), label=spec.name,
+                       enabled=sys.stderr.isatty() if progress is None else progress, min_interval=0.0)
+        try:
+            futures = [client.submit(_dask_task, spec.to_dict(), size, s, trajectories_every, pure=False)
+                       for s in shards]
+            for fut in as_completed(futures):
+                fingerprint, results = fut.result()
+                if fingerprint != sd.fingerprint:
+                    raise ValueError("a Dask worker computes this sweep under another fingerprint (another jaxsim "
+                                     "or JAX version?): its chunks are not used; install the driver's versions on "
+                                     "the workers")
+                for j, arrays in results:
+                    sd.write(j, arrays)
+                    bar.update(len(arrays["sample"]), failed=int(np.sum(arrays["failed"])))
+        finally:
+            if own:
+                client.close()
+                cluster.close()
+        return merge_into(sd, spec, (), trajectories_every)

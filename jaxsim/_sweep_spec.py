@@ -24,21 +24,31 @@ the filter coefficient ``N``.
 
 Everything here is plain numpy (no JAX tracing), so a definition is checked and sampled
 completely before any compute: an invalid one raises ``ValueError`` naming the problem.
+The resolved sweep is checked whatever is swept: the base parameters and gains (preset
+plus overrides) and every sample row obey the fields' rules. Types are strict: a flag is
+a bool, a number a real number (never a string or a bool), a count an int.
+
+:func:`fingerprint_inputs` lists everything that fixes a sweep's numbers (the resolved
+parameters, gains, reference and options, the package and JAX versions); a sweep
+directory resumes only under the same inputs (``jaxsim._sweep_store``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
+import inspect
 import itertools
 import json
 import math
+import numbers
 from statistics import NormalDist
 from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
-from ._params import _NONNEGATIVE, _POSITIVE, GAIN_FIELDS, PARAM_FIELDS, Gains, Params
+from ._params import _NONNEGATIVE, _POSITIVE, GAIN_FIELDS, PARAM_FIELDS, PARAM_UNITS, Gains, Params
 
 
 FIELDS: tuple[str, ...] = PARAM_FIELDS + GAIN_FIELDS
@@ -59,6 +69,74 @@ REFERENCE_KINDS = ("paper", "step", "steps", "square_wave", "sine")
 _METHODS = ("rk4", "heun", "euler")
 _CONTACT_LAWS = ("linear", "no_pull")
 _DTYPES = ("float64", "float32")
+_GAIN_UNITS = {"kp": "V/rad", "ki": "V/(rad s)", "kd": "V s/rad", "N": "rad/s"}
+
+FORMAT = "jaxsim-sweep/2"
+"""Format of sweep directories and chunk files (2: chunks carry a fingerprint and a
+SHA-256 checksum; the fingerprint covers the resolved inputs and the versions)."""
+
+
+# --------------------------------------------------------------------------------------
+# Strict values
+# --------------------------------------------------------------------------------------
+
+
+def _is_number(v: Any) -> bool:
+    """A real number: int or float (numpy's too, 0-d arrays included), never a bool or a string."""
+    if isinstance(v, (bool, np.bool_)):
+        return False
+    if isinstance(v, numbers.Real):
+        return True
+    dtype = getattr(v, "dtype", None)
+    return dtype is not None and np.ndim(v) == 0 and np.dtype(dtype).kind in "iuf"
+
+
+def _is_int(v: Any) -> bool:
+    """An integer, never a bool (``True`` is an int to Python, not a count to a user)."""
+    return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_))
+
+
+def _numbers_only(v: Any) -> bool:
+    """A number or a (nested) sequence / array of numbers."""
+    dtype = getattr(v, "dtype", None)
+    if dtype is not None and np.ndim(v) > 0:
+        return np.dtype(dtype).kind in "iuf"
+    if isinstance(v, (list, tuple)):
+        return all(_numbers_only(x) for x in v)
+    return _is_number(v)
+
+
+def _describe(v: Any) -> str:
+    """A wrong value as an error message shows it: its (TOML) type, then the value."""
+    if isinstance(v, (bool, np.bool_)):
+        return f"the boolean {'true' if v else 'false'}"
+    if isinstance(v, str):
+        return f"the string {v!r}"
+    if _is_int(v):
+        return f"the integer {int(v)}"
+    if _is_number(v):
+        return f"the float {float(v)!r}"
+    if isinstance(v, Mapping):
+        return "a table"
+    if isinstance(v, (list, tuple)):
+        text = repr(list(v))
+        return f"the list {text if len(text) <= 60 else text[:57] + '...'}"
+    if v is None:
+        return "nothing (None)"
+    return f"{type(v).__name__} {v!r}"
+
+
+def _flag(v: Any, name: str, what: str) -> bool:
+    # bool("false") is True: a string must never pass for a flag.
+    if not isinstance(v, (bool, np.bool_)):
+        raise ValueError(f"{what}: {name} must be true or false, got {_describe(v)}")
+    return bool(v)
+
+
+def _float_tuple(vals: Any, what: str) -> tuple[float, ...]:
+    if isinstance(vals, (str, bytes)) or not _numbers_only(vals):
+        raise ValueError(f"{what}: values must be numbers, got {_describe(vals)}")
+    return tuple(float(v) for v in np.ravel(np.asarray(vals, dtype=float)))
 
 
 # --------------------------------------------------------------------------------------
@@ -213,6 +291,8 @@ def lognormal(mu: float, sigma: float, low: float = 0.0, high: float = math.inf)
 def _fields_tuple(fields: Union[str, Sequence[str]]) -> tuple[str, ...]:
     if isinstance(fields, str):
         fields = (fields,)
+    if not isinstance(fields, (tuple, list)):
+        raise ValueError(f"a sweep dimension's fields must be a name or a list of names, got {_describe(fields)}")
     fields = tuple(fields)
     if not fields:
         raise ValueError("a sweep dimension needs at least one field")
@@ -273,19 +353,25 @@ Dimension = Union[Grid, Random, Values]
 
 
 def grid(fields: Union[str, Sequence[str]], values: Any, *, relative: bool = False) -> Grid:
-    """A grid axis over ``values`` for ``fields`` (set together)."""
-    return Grid(_fields_tuple(fields), tuple(float(v) for v in np.ravel(np.asarray(values, dtype=float))), bool(relative))
+    """A grid axis over ``values`` (numbers) for ``fields`` (set together)."""
+    fields = _fields_tuple(fields)
+    what = f"grid over {', '.join(fields)}"
+    return Grid(fields, _float_tuple(values, what), _flag(relative, "relative", what))
 
 
 def random(fields: Union[str, Sequence[str]], dist: Distribution, *, relative: bool = False,
            shared: bool = False) -> Random:
     """A random dimension: ``fields`` drawn from ``dist`` (independently unless ``shared``)."""
-    return Random(_fields_tuple(fields), dist, bool(relative), bool(shared))
+    fields = _fields_tuple(fields)
+    what = f"random over {', '.join(fields)}"
+    return Random(fields, dist, _flag(relative, "relative", what), _flag(shared, "shared", what))
 
 
 def values(fields: Union[str, Sequence[str]], vals: Any, *, relative: bool = False) -> Values:
-    """Explicit values for ``fields`` (one per draw)."""
-    return Values(_fields_tuple(fields), tuple(float(v) for v in np.ravel(np.asarray(vals, dtype=float))), bool(relative))
+    """Explicit values (numbers, one per draw) for ``fields``."""
+    fields = _fields_tuple(fields)
+    what = f"values over {', '.join(fields)}"
+    return Values(fields, _float_tuple(vals, what), _flag(relative, "relative", what))
 
 
 # --------------------------------------------------------------------------------------
@@ -410,9 +496,9 @@ class Sweep:
         d["base"] = {k: float(v) for k, v in d.get("base", {}).items()}
         return cls(dimensions=tuple(dims), **d)
 
-    def fingerprint(self) -> str:
-        """SHA-256 of the canonical JSON of the definition (what resume checks)."""
-        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+    def fingerprint(self, trajectories_every: int | None = None) -> str:
+        """SHA-256 of :func:`fingerprint_inputs` (what a resume, a merge and a chunk check)."""
+        return hashlib.sha256(json.dumps(fingerprint_inputs(self, trajectories_every), sort_keys=True).encode()).hexdigest()
 
 
 def _json_float(v: Any) -> Any:
@@ -425,6 +511,11 @@ def _json_float(v: Any) -> Any:
 # --------------------------------------------------------------------------------------
 
 
+def _suggest(name: str, choices: Sequence[str]) -> str:
+    close = [c for c in choices if c.lower() == str(name).lower()] or difflib.get_close_matches(str(name), choices, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def _expand(fields: tuple[str, ...]) -> tuple[str, ...]:
     out = []
     for f in fields:
@@ -433,9 +524,8 @@ def _expand(fields: tuple[str, ...]) -> tuple[str, ...]:
         elif f in FIELDS:
             out.append(f)
         else:
-            hint = [g for g in FIELDS + tuple(_ALIASES) if g.lower() == f.lower()]
             raise ValueError(
-                f"unknown sweep field {f!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                f"unknown sweep field {f!r}" + _suggest(f, FIELDS + tuple(_ALIASES))
                 + f"; Params fields: {', '.join(PARAM_FIELDS)}; gain fields: {', '.join(GAIN_FIELDS)} "
                 "or kp/ki/kd for all three modes"
             )
@@ -443,13 +533,29 @@ def _expand(fields: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def base_values(spec: Sweep) -> dict[str, float]:
-    """Base value of every atomic field (Params preset + overrides, Gains default + overrides)."""
-    unknown = set(spec.base) - set(PARAM_FIELDS)
-    if unknown:
-        raise ValueError(f"[base]: unknown Params field(s) {sorted(unknown)}; fields: {', '.join(PARAM_FIELDS)}")
-    unknown = set(spec.base_gains) - {"kp", "ki", "kd", "N"}
-    if unknown:
-        raise ValueError(f"[gains]: unknown gain field(s) {sorted(unknown)}; use kp, ki, kd (3 values each) and N")
+    """Base value of every atomic field (Params preset + overrides, Gains default + overrides).
+
+    Checks the overrides' names and types (numbers; ``kp``/``ki``/``kd`` three numbers
+    each), not their values: :func:`validate` does that.
+    """
+    if not isinstance(spec.base, Mapping):
+        raise ValueError(f"[base] must be a table of Params overrides, got {_describe(spec.base)}")
+    if not isinstance(spec.base_gains, Mapping):
+        raise ValueError(f"[gains] must be a table (kp, ki, kd, N), got {_describe(spec.base_gains)}")
+    for k, v in spec.base.items():
+        if k not in PARAM_FIELDS:
+            raise ValueError(f"[base]: unknown Params field {k!r}{_suggest(k, PARAM_FIELDS)}; "
+                             f"fields: {', '.join(PARAM_FIELDS)}")
+        if not _is_number(v):
+            raise ValueError(f"[base] {k} must be a number [{PARAM_UNITS[k]}], got {_describe(v)}")
+    for k, v in spec.base_gains.items():
+        if k not in _GAIN_UNITS:
+            raise ValueError(f"[gains]: unknown gain field {k!r}{_suggest(k, tuple(_GAIN_UNITS))}; "
+                             "use kp, ki, kd (3 values each: modes 0, 1, 2) and N")
+        if k == "N" and not _is_number(v):
+            raise ValueError(f"[gains] N must be a number [rad/s], got {_describe(v)}")
+        if k != "N" and (isinstance(v, (str, bytes)) or not _numbers_only(v) or np.shape(v) != (3,)):
+            raise ValueError(f"[gains] {k} must be 3 numbers [{_GAIN_UNITS[k]}] (modes 0, 1, 2), got {_describe(v)}")
     with _host64():
         p = Params.default(dtype=np.float64).to_dict()
         g = Gains.default(dtype=np.float64)
@@ -457,8 +563,6 @@ def base_values(spec: Sweep) -> dict[str, float]:
     out = {k: float(v) for k, v in p.items()}
     for name in ("kp", "ki", "kd"):
         arr = np.asarray(spec.base_gains.get(name, np.asarray(getattr(g, name))), dtype=float)
-        if arr.shape != (3,):
-            raise ValueError(f"[gains]: {name} needs 3 values (modes 0, 1, 2), got shape {arr.shape}")
         for k in range(3):
             out[f"{name}{k}"] = float(arr[k])
     out["N"] = float(spec.base_gains.get("N", np.asarray(g.N)))
@@ -473,6 +577,49 @@ def _field_rule(field: str) -> str | None:
     return None
 
 
+def _unit(field: str) -> str:
+    return PARAM_UNITS.get(field) or _GAIN_UNITS["N" if field == "N" else field[:2]]
+
+
+def _bad_values(field: str, a: np.ndarray) -> np.ndarray:
+    """Mask of the values of ``field`` its rule forbids (NaN always; inf except voltage limits)."""
+    a = np.asarray(a, dtype=float)
+    rule = _field_rule(field)
+    bad = np.isnan(a)
+    if rule == "> 0":
+        bad |= ~(a > 0)
+    elif rule == ">= 0":
+        bad |= ~(a >= 0)
+    if field not in ("V_max_d", "V_max_a"):  # inf is "no limit" for a voltage limit only
+        bad |= np.isinf(a)
+    return bad
+
+
+def _value_problem(field: str, v: float) -> str:
+    """What is wrong with one value ``v`` of ``field`` (one that :func:`_bad_values` flags)."""
+    unit = _unit(field)
+    if math.isnan(v):
+        return f"is NaN [{unit}]"
+    rule = _field_rule(field)
+    if rule == "> 0" and not v > 0 or rule == ">= 0" and not v >= 0:
+        return f"must be {rule} [{unit}], got {v!r}"
+    return f"must be finite [{unit}], got {v!r}"
+
+
+def _check_base(base: Mapping[str, float]) -> None:
+    """The resolved base point: every Params field and gain obeys its rule, swept or not."""
+    for f in PARAM_FIELDS:
+        if _bad_values(f, base[f]):
+            raise ValueError(f"[base] {f} {_value_problem(f, base[f])}")
+    for name in ("kp", "ki", "kd"):
+        for k in range(3):
+            v = base[f"{name}{k}"]
+            if _bad_values(f"{name}{k}", v):
+                raise ValueError(f"[gains] {name} (mode {k}) {_value_problem(f'{name}{k}', v)}")
+    if _bad_values("N", base["N"]):
+        raise ValueError(f"[gains] N {_value_problem('N', base['N'])}")
+
+
 def _check_support(field: str, lo: float, hi: float, what: str, lo_open: bool = False) -> None:
     """Check that every value in [lo, hi] (or (lo, hi] with ``lo_open``) is allowed for ``field``."""
     rule = _field_rule(field)
@@ -482,34 +629,72 @@ def _check_support(field: str, lo: float, hi: float, what: str, lo_open: bool = 
         raise ValueError(f"{what}: {field} must be {rule}, but the values range over [{lo:g}, {hi:g}]{hint}")
 
 
-def validate(spec: Sweep) -> None:
+def _dimension_labels(spec: Sweep, labels: Sequence[str] | None) -> list[str]:
+    """How errors name each dimension: the TOML entry (``[[random]] #2``) or its index."""
+    if labels is not None:
+        return list(labels)
+    out = []
+    for i, d in enumerate(spec.dimensions):
+        fields = getattr(d, "fields", ())
+        fields = ", ".join(fields) if isinstance(fields, tuple) else repr(fields)
+        out.append(f"dimension {i} ({type(d).__name__.lower()} over {fields})")
+    return out
+
+
+def _check_number_option(name: str, v: Any, *, positive: bool = False) -> None:
+    if not _is_number(v):
+        raise ValueError(f"[simulation] {name} must be a number, got {_describe(v)}")
+    if math.isnan(float(v)):
+        raise ValueError(f"[simulation] {name} is NaN")
+    if positive and not float(v) > 0:
+        raise ValueError(f"[simulation] {name} must be > 0, got {v!r}")
+
+
+def validate(spec: Sweep, _labels: Sequence[str] | None = None) -> None:
     """Check a definition completely, without any compute; raise ``ValueError`` if invalid.
 
-    Checks: known fields, each field in one dimension only, non-empty grids, finite values,
-    distribution parameters, that every value a dimension can produce respects the
-    field's sign rule (masses, lengths, radii, inductances, voltage limits and N > 0;
-    stiffness, damping, backlash, resistances, motor constants >= 0), ``n`` consistent
-    with the random / explicit dimensions, and the scenario options.
+    Checks: types (numbers, ints, bools, strings where each belongs), known fields, the
+    resolved base point (every ``Params`` field and gain of the preset plus ``base`` /
+    ``base_gains``, swept or not: NaN, signs, finiteness), each field in one dimension
+    only, non-empty grids, finite values, distribution parameters, that every value a
+    dimension can produce respects the field's sign rule (masses, lengths, radii,
+    inductances, voltage limits and N > 0; stiffness, damping, backlash, resistances,
+    motor constants >= 0), ``n`` consistent with the random / explicit dimensions, the
+    reference (its kind and arguments) and the scenario options. The sample rows
+    themselves are checked by :func:`sample_table`.
     """
     if not isinstance(spec, Sweep):
         raise ValueError(f"expected a jaxsim.sweep.Sweep, got {type(spec).__name__}")
+    if not isinstance(spec.name, str):
+        raise ValueError(f"name must be a string, got {_describe(spec.name)}")
+    if not isinstance(spec.dimensions, (tuple, list)):
+        raise ValueError(f"dimensions must be a tuple of grid / random / values dimensions, got "
+                         f"{_describe(spec.dimensions)}")
     base = base_values(spec)
-    seen: dict[str, int] = {}
+    _check_base(base)
+    labels = _dimension_labels(spec, _labels)
+    seen: dict[str, str] = {}
     has_draws = False
     for i, d in enumerate(spec.dimensions):
-        what = f"dimension {i} ({type(d).__name__.lower()} over {', '.join(d.fields)})"
+        what = labels[i]
         if not isinstance(d, (Grid, Random, Values)):
-            raise ValueError(f"dimension {i}: expected grid, random or values, got {type(d).__name__}")
-        atoms = _expand(d.fields)
+            raise ValueError(f"{what}: expected grid, random or values, got {type(d).__name__}")
+        try:
+            atoms = _expand(_fields_tuple(d.fields))
+        except ValueError as err:
+            raise ValueError(f"{what}: {err}") from None
+        _flag(d.relative, "relative", what)
+        if isinstance(d, Random):
+            _flag(d.shared, "shared", what)
         for f in atoms:
             if f in seen:
-                raise ValueError(f"{what}: field {f} is already swept by dimension {seen[f]}")
-            seen[f] = i
+                raise ValueError(f"{what}: field {f} is already swept by {seen[f]}")
+            seen[f] = what
             if d.relative and base[f] == 0:
                 raise ValueError(f"{what}: relative values of {f} multiply its base value 0, so they are all 0; "
                                  "give absolute values")
         if isinstance(d, (Grid, Values)):
-            vals = np.asarray(d.values, dtype=float)
+            vals = np.asarray(_float_tuple(d.values, what), dtype=float)
             if vals.size == 0:
                 raise ValueError(f"{what}: empty list of values")
             if np.isnan(vals).any():
@@ -523,6 +708,9 @@ def validate(spec: Sweep) -> None:
             has_draws = True
             if not isinstance(d.dist, (Uniform, Normal, LogNormal)):
                 raise ValueError(f"{what}: unknown distribution {d.dist!r}")
+            for k, v in dataclasses.asdict(d.dist).items():
+                if not _is_number(v):
+                    raise ValueError(f"{what}: {k} must be a number, got {_describe(v)}")
             try:
                 d.dist.check()
             except ValueError as err:
@@ -535,41 +723,49 @@ def validate(spec: Sweep) -> None:
             if isinstance(d, (Grid, Values)) and f not in ("V_max_d", "V_max_a") and not (
                     math.isfinite(flo) and math.isfinite(fhi)):
                 raise ValueError(f"{what}: {f} must be finite, got values in [{flo:g}, {fhi:g}]")
+    if spec.n is not None and not (_is_int(spec.n) and spec.n >= 1):
+        raise ValueError(f"n must be an integer >= 1, got {_describe(spec.n)}")
     if has_draws and spec.n is None:
         n_vals = {len(d.values) for d in spec.dimensions if isinstance(d, Values)}
         raise ValueError("random / explicit dimensions need the number of draws n"
                          + (f" (the explicit values have {sorted(n_vals)})" if n_vals else ""))
-    if spec.n is not None:
-        if not (isinstance(spec.n, (int, np.integer)) and not isinstance(spec.n, bool) and spec.n >= 1):
-            raise ValueError(f"n must be an integer >= 1, got {spec.n!r}")
-        if not has_draws:
-            raise ValueError(f"n = {spec.n} given, but no random or explicit (values) dimension uses it")
+    if spec.n is not None and not has_draws:
+        raise ValueError(f"n = {spec.n} given, but no random or explicit (values) dimension uses it")
+    if not (_is_int(spec.seed) and spec.seed >= 0):
+        raise ValueError(f"seed must be an integer >= 0, got {_describe(spec.seed)}")
+    if isinstance(spec.controllers, str) or not isinstance(spec.controllers, (tuple, list)):
+        raise ValueError(f"controllers must be a list of {CONTROLLERS}, got {_describe(spec.controllers)}")
     if not spec.controllers or any(c not in CONTROLLERS for c in spec.controllers):
         raise ValueError(f"controllers must be a non-empty list of {CONTROLLERS}, got {list(spec.controllers)}")
     if len(set(spec.controllers)) != len(spec.controllers):
         raise ValueError(f"controllers listed twice: {list(spec.controllers)}")
     if spec.method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {spec.method!r}")
+        raise ValueError(f"[simulation] method must be one of {_METHODS}, got {spec.method!r}")
     if spec.contact_law not in _CONTACT_LAWS:
-        raise ValueError(f"contact_law must be one of {_CONTACT_LAWS}, got {spec.contact_law!r}")
+        raise ValueError(f"[simulation] contact_law must be one of {_CONTACT_LAWS}, got {spec.contact_law!r}")
     if spec.dtype not in _DTYPES:
         raise ValueError(f"dtype must be one of {_DTYPES}, got {spec.dtype!r}")
-    if not (math.isfinite(spec.dt) and spec.dt > 0 and math.isfinite(spec.t_final) and spec.t_final > 0):
+    for name in ("t_final", "dt", "divergence_threshold", "settling_threshold"):
+        _check_number_option(name, getattr(spec, name), positive=name != "settling_threshold")
+    if not (math.isfinite(spec.dt) and math.isfinite(spec.t_final)):
         raise ValueError(f"dt and t_final must be finite and > 0, got dt={spec.dt}, t_final={spec.t_final}")
     n_steps = round(spec.t_final / spec.dt)
     if n_steps < 1 or abs(n_steps * spec.dt - spec.t_final) > 1e-9 * max(1.0, spec.t_final):
         raise ValueError(f"t_final = {spec.t_final} s is not a whole number of steps dt = {spec.dt} s")
-    if not (isinstance(spec.metrics_every, (int, np.integer)) and spec.metrics_every >= 1
-            and n_steps % spec.metrics_every == 0):
-        raise ValueError(f"metrics_every must be an int >= 1 dividing the {n_steps} steps, got {spec.metrics_every!r}")
+    if not (_is_int(spec.metrics_every) and spec.metrics_every >= 1 and n_steps % spec.metrics_every == 0):
+        raise ValueError(f"[simulation] metrics_every must be an integer >= 1 dividing the {n_steps} steps, "
+                         f"got {_describe(spec.metrics_every)}")
     if not 0 < spec.settling_threshold < 1:
-        raise ValueError(f"settling_threshold must be in (0, 1), got {spec.settling_threshold}")
-    if not float(spec.divergence_threshold) > 0:
-        raise ValueError(f"divergence_threshold must be > 0, got {spec.divergence_threshold}")
-    kind = dict(spec.reference).get("kind")
-    if kind not in REFERENCE_KINDS:
-        raise ValueError(f"reference kind must be one of {REFERENCE_KINDS}, got {kind!r}")
-    make_reference(spec.reference, dtype=np.float64)  # argument errors surface here
+        raise ValueError(f"[simulation] settling_threshold must be in (0, 1), got {spec.settling_threshold}")
+    if spec.controller_period is not None:
+        _check_number_option("controller_period", spec.controller_period, positive=True)
+        k = round(spec.controller_period / spec.dt)
+        if not math.isfinite(spec.controller_period) or k < 1 or abs(k * spec.dt - spec.controller_period) > \
+                1e-9 * spec.controller_period:
+            raise ValueError(f"[simulation] controller_period = {spec.controller_period} s must be a whole number "
+                             f"(>= 1) of steps dt = {spec.dt} s")
+    resolved_reference(spec.reference)
+    make_reference(spec.reference, dtype=np.float64)  # value errors (negative times, ...) surface here
 
 
 def _host64():
@@ -583,6 +779,50 @@ def _host64():
     return jax.enable_x64(True)
 
 
+def _reference_maker(kind: str):
+    from . import _signals as R
+
+    return {"paper": R.paper_reference, "step": R.step, "steps": R.steps, "square_wave": R.square_wave,
+            "sine": R.sine}[kind]
+
+
+def resolved_reference(ref: Mapping[str, Any]) -> dict[str, Any]:
+    """The reference with every argument, defaults filled in (JSON types).
+
+    Args:
+        ref: ``{"kind": one of REFERENCE_KINDS, **arguments}``; arguments are numbers or
+            lists of numbers (times [s], levels [rad], frequencies [Hz], ...).
+
+    Returns:
+        ``{"kind": ..., argument: value, ...}`` for every argument of the signal's
+        function (what fixes r(t); a changed default changes it).
+    """
+    if not isinstance(ref, Mapping):
+        raise ValueError(f"[reference] must be a table with a kind, got {_describe(ref)}")
+    kind = ref.get("kind")
+    if kind not in REFERENCE_KINDS:
+        raise ValueError(f"[reference] kind: the reference kind must be one of {REFERENCE_KINDS}, "
+                         f"got {_describe(kind)}")
+    params = {k: p for k, p in inspect.signature(_reference_maker(kind)).parameters.items() if k != "dtype"}
+    out: dict[str, Any] = {"kind": kind}
+    for k, v in ref.items():
+        if k == "kind":
+            continue
+        if k not in params:
+            raise ValueError(f"[reference] unknown key {k!r} for kind {kind!r}{_suggest(k, tuple(params))}; "
+                             f"its arguments: {', '.join(params)}")
+        if isinstance(v, (str, bytes)) or not _numbers_only(v):
+            raise ValueError(f"[reference] {k} must be a number or a list of numbers, got {_describe(v)}")
+    for k, p in params.items():
+        if k in ref:
+            out[k] = np.asarray(ref[k], dtype=float).tolist()
+        elif p.default is inspect.Parameter.empty:
+            raise ValueError(f"[reference] kind {kind!r} needs {k}")
+        else:
+            out[k] = np.asarray(p.default, dtype=float).tolist()
+    return out
+
+
 def make_reference(ref: Mapping[str, Any], dtype: Any = None):
     """The jaxsim reference object for a ``{"kind": ..., **arguments}`` mapping.
 
@@ -592,15 +832,45 @@ def make_reference(ref: Mapping[str, Any], dtype: Any = None):
     if dtype is np.float64:
         with _host64():
             return make_reference(ref, dtype="float64")
-    from . import _signals as R
-
     args = {k: v for k, v in dict(ref).items() if k != "kind"}
-    make = {"paper": R.paper_reference, "step": R.step, "steps": R.steps, "square_wave": R.square_wave,
-            "sine": R.sine}[ref["kind"]]
     try:
-        return make(**args, dtype=dtype)
+        return _reference_maker(ref["kind"])(**args, dtype=dtype)
     except TypeError as err:
-        raise ValueError(f"reference {ref['kind']!r}: {err}") from None
+        raise ValueError(f"[reference] kind {ref['kind']!r}: {err}") from None
+
+
+def fingerprint_inputs(spec: Sweep, trajectories_every: int | None = None) -> dict[str, Any]:
+    """Everything that fixes a sweep's stored numbers, flat and labelled.
+
+    A sweep directory stores this and resumes only under equal inputs, so one result
+    never mixes two models: the definition (name, controllers, n, seed, dimensions), the
+    resolved base point (every ``Params`` field and gain, preset plus overrides: a changed
+    preset counts), the resolved reference, the simulation options and dtype,
+    ``trajectories_every`` (the stored arrays' shapes) and the jaxsim and JAX versions.
+    The labels read as the changes are reported (``base m``, ``package version``).
+
+    Returns:
+        dict label -> JSON value, in a stable order.
+    """
+    import jax
+
+    import jaxsim
+
+    validate(spec)
+    out: dict[str, Any] = {"format": FORMAT, "package version": str(jaxsim.__version__),
+                           "jax version": str(jax.__version__), "name": spec.name,
+                           "controllers": list(spec.controllers), "n": spec.n, "seed": int(spec.seed)}
+    for i, d in enumerate(spec.to_dict()["dimensions"]):
+        out[f"dimension {i}"] = d
+    out.update((f"base {k}", _json_float(v)) for k, v in base_values(spec).items())
+    out.update((f"reference {k}", v) for k, v in resolved_reference(spec.reference).items())
+    for k in ("t_final", "dt", "method", "contact_law", "controller_period", "divergence_threshold",
+              "metrics_every", "settling_threshold"):
+        v = getattr(spec, k)
+        out[f"simulation {k}"] = _json_float(v) if _is_number(v) and not _is_int(v) else v
+    out["dtype"] = spec.dtype
+    out["trajectories_every"] = None if trajectories_every is None else int(trajectories_every)
+    return json.loads(json.dumps(out))  # the stored form (lists, not tuples), so equal means equal
 
 
 def _stream(seed: int, field: str) -> np.random.Generator:
@@ -609,19 +879,26 @@ def _stream(seed: int, field: str) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), key])))
 
 
-def sample_table(spec: Sweep) -> dict[str, np.ndarray]:
-    """All sample rows of a sweep, in run order (validated first).
+def sample_table(spec: Sweep, _labels: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """All sample rows of a sweep, in run order (the definition and every row validated).
 
     Returns:
         dict of (n_samples,) columns: ``sample`` (int64 row index), ``controller`` (str),
         ``point`` (grid point, int64), ``draw`` (draw index, int64), and one float64
         column per swept atomic field, with absolute values [SI].
+
+    Raises:
+        ValueError: an invalid definition, or a row whose value breaks its field's rule
+            (named by sample, controller, grid point and draw, and the dimension that
+            set it).
     """
-    validate(spec)
+    validate(spec, _labels)
+    labels = _dimension_labels(spec, _labels)
     base = base_values(spec)
     n_c, n_g, n_d = len(spec.controllers), spec.n_points, spec.n_draws
     total = n_c * n_g * n_d
     cols: dict[str, np.ndarray] = {}
+    source: dict[str, str] = {}  # field -> the dimension that sets it (for row errors)
     # Grid axes: Cartesian product, first axis outermost.
     grids = [d for d in spec.dimensions if isinstance(d, Grid)]
     if grids:
@@ -634,7 +911,8 @@ def sample_table(spec: Sweep) -> dict[str, np.ndarray]:
         for f in _expand(d.fields):
             point_cols[f] = v * base[f] if d.relative else v.copy()
     draw_cols: dict[str, np.ndarray] = {}
-    for d in spec.dimensions:
+    for i, d in enumerate(spec.dimensions):
+        source.update((f, labels[i]) for f in _expand(d.fields))
         if isinstance(d, Values):
             v = np.asarray(d.values, dtype=float)
             for f in _expand(d.fields):
@@ -661,19 +939,17 @@ def sample_table(spec: Sweep) -> dict[str, np.ndarray]:
             cols[f] = point_cols[f][point]
         elif f in draw_cols:
             cols[f] = draw_cols[f][draw]
-    # The concrete values must form valid parameters (catches anything the range checks
-    # above let through, e.g. a NaN); Params.validate names the field.
-    p_over = {k: v for k, v in cols.items() if k in PARAM_FIELDS}
-    if p_over:
-        full = dict(base)
-        full.update(p_over)
-        try:
-            with _host64():
-                Params.from_dict({k: full[k] for k in PARAM_FIELDS}, dtype=np.float64).validate()
-        except ValueError as err:
-            raise ValueError(f"sampled parameters are invalid: {err}") from None
-    if "N" in cols and not (cols["N"] > 0).all():
-        raise ValueError("sampled derivative-filter coefficients N must be > 0")
+    # Every row is a full run: the base (checked in validate) with the swept values in
+    # place, so checking each swept column checks every row's Params and Gains. It
+    # catches what the range checks let through (an underflow to 0, a NaN).
+    for f in FIELDS:
+        if f in cols:
+            bad = np.flatnonzero(_bad_values(f, cols[f]))
+            if bad.size:
+                k = int(bad[0])
+                raise ValueError(f"sample {k} ({cols['controller'][k]}, grid point {point[k]}, draw {draw[k]}; "
+                                 f"{bad.size} bad row(s) in all): {f} {_value_problem(f, float(cols[f][k]))} "
+                                 f"(set by {source[f]})")
     return cols
 
 
@@ -687,13 +963,190 @@ def swept_fields(spec: Sweep) -> tuple[str, ...]:
 # TOML
 # --------------------------------------------------------------------------------------
 
-_TOP_KEYS = {"name", "controllers", "n", "seed", "dtype", "simulation", "reference", "base", "gains", "grid",
-             "random", "values"}
-_SIM_KEYS = {"t_final", "dt", "method", "contact_law", "controller_period", "divergence_threshold",
-             "metrics_every", "settling_threshold"}
+_TOP_KEYS = ("name", "controllers", "n", "seed", "dtype", "simulation", "reference", "base", "gains", "grid",
+             "random", "values")
+_SIM_KEYS = ("t_final", "dt", "method", "contact_law", "controller_period", "divergence_threshold",
+             "metrics_every", "settling_threshold")
+_MISSING = object()
 
 
-def from_toml_dict(doc: Mapping[str, Any]) -> Sweep:
+class _Table:
+    """One TOML table being read: typed getters whose errors name the key and the table.
+
+    TOML has types, so they are kept: a flag must be a boolean (``"false"`` is a string,
+    and Python's ``bool("false")`` is True), a number an integer or float (not a string,
+    not a boolean), a count an integer (``16.0`` is refused), a list a list.
+    """
+
+    def __init__(self, value: Any, where: str):
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{where} must be a table, got {_describe(value)}")
+        self.data = dict(value)
+        self.where = where
+
+    def _key(self, key: str) -> str:
+        return f"{self.where} {key}"
+
+    def unknown(self, allowed: Sequence[str], note: str = "") -> None:
+        extra = [k for k in self.data if k not in allowed]
+        if extra:
+            raise ValueError(f"{self.where}: unknown key(s) {extra}{_suggest(extra[0], tuple(allowed))}{note}; "
+                             f"allowed: {', '.join(allowed)}")
+
+    def get(self, key: str, default: Any = _MISSING) -> Any:
+        if key not in self.data:
+            if default is _MISSING:
+                raise ValueError(f"{self._key(key)} is missing")
+            return default
+        return self.data[key]
+
+    def number(self, key: str, default: Any = _MISSING) -> Any:
+        v = self.get(key, default)
+        if key in self.data and not _is_number(v):
+            raise ValueError(f"{self._key(key)} must be a number, got {_describe(v)}")
+        return float(v) if key in self.data else v
+
+    def integer(self, key: str, default: Any = _MISSING) -> Any:
+        v = self.get(key, default)
+        if key in self.data and not _is_int(v):
+            raise ValueError(f"{self._key(key)} must be an integer, got {_describe(v)}")
+        return v
+
+    def flag(self, key: str, default: bool = False) -> bool:
+        v = self.get(key, default)
+        if not isinstance(v, bool):
+            raise ValueError(f"{self._key(key)} must be true or false, got {_describe(v)}")
+        return v
+
+    def string(self, key: str, default: Any = _MISSING) -> Any:
+        v = self.get(key, default)
+        if key in self.data and not isinstance(v, str):
+            raise ValueError(f"{self._key(key)} must be a string, got {_describe(v)}")
+        return v
+
+    def strings(self, key: str, default: Any = _MISSING) -> Any:
+        v = self.get(key, default)
+        if key in self.data and not (isinstance(v, list) and v and all(isinstance(x, str) for x in v)):
+            raise ValueError(f"{self._key(key)} must be a non-empty list of strings, got {_describe(v)}")
+        return v
+
+    def numbers(self, key: str, default: Any = _MISSING) -> Any:
+        v = self.get(key, default)
+        if key not in self.data:
+            return v
+        if not isinstance(v, list):
+            raise ValueError(f"{self._key(key)} must be a list of numbers, got {_describe(v)}")
+        for k, x in enumerate(v):
+            if not _is_number(x):
+                raise ValueError(f"{self._key(key)}[{k}] must be a number, got {_describe(x)}")
+        return [float(x) for x in v]
+
+    def tables(self, key: str) -> list["_Table"]:
+        """An array of tables (``[[grid]]``), each named ``[[grid]] #1``, ``#2``, ..."""
+        v = self.get(key, [])
+        if not (isinstance(v, list) and all(isinstance(e, Mapping) for e in v)):
+            raise ValueError(f"{key} must be an array of tables ([[{key}]] entries), got {_describe(v)}")
+        return [_Table(e, f"[[{key}]] #{i + 1}") for i, e in enumerate(v)]
+
+    def fields(self) -> tuple[str, ...]:
+        if ("field" in self.data) == ("fields" in self.data):
+            raise ValueError(f"{self.where}: give field = \"NAME\" or fields = [\"NAME\", ...]")
+        if "field" in self.data:
+            return (self.string("field"),)
+        return tuple(self.strings("fields"))
+
+
+def _from_toml(doc: Mapping[str, Any]) -> tuple[Sweep, list[str]]:
+    """The :class:`Sweep` of a parsed TOML document and the TOML name of each dimension."""
+    top = _Table(doc, "top-level")
+    top.unknown(_TOP_KEYS)
+    sim = _Table(top.get("simulation", {}), "[simulation]")
+    sim.unknown(_SIM_KEYS)
+    options: dict[str, Any] = {}
+    for k in ("t_final", "dt", "controller_period", "divergence_threshold", "settling_threshold"):
+        if k in sim.data:
+            options[k] = sim.number(k)
+    for k in ("method", "contact_law"):
+        if k in sim.data:
+            options[k] = sim.string(k)
+    if "metrics_every" in sim.data:
+        options["metrics_every"] = sim.integer("metrics_every")
+    dims: list[Dimension] = []
+    labels: list[str] = []
+    for e in top.tables("grid"):
+        fields = e.fields()
+        given = [k for k in ("values", "linspace", "geomspace") if k in e.data]
+        if len(given) != 1:
+            raise ValueError(f"{e.where}: give exactly one of values, linspace = [a, b, k], geomspace = [a, b, k]")
+        if given[0] == "values":
+            vals = e.numbers("values")
+        else:
+            spec3 = e.get(given[0])
+            if not (isinstance(spec3, list) and len(spec3) == 3 and _is_number(spec3[0]) and _is_number(spec3[1])
+                    and _is_int(spec3[2]) and spec3[2] >= 1):
+                raise ValueError(f"{e.where} {given[0]} must be [start, stop, count] (two numbers and an "
+                                 f"integer count >= 1), got {_describe(spec3)}")
+            if given[0] == "geomspace" and not (spec3[0] > 0 and spec3[1] > 0):
+                raise ValueError(f"{e.where} geomspace needs start, stop > 0, got {spec3}")
+            fn = np.linspace if given[0] == "linspace" else np.geomspace
+            vals = fn(float(spec3[0]), float(spec3[1]), int(spec3[2]))
+        e.unknown(("field", "fields", given[0], "relative"))
+        dims.append(grid(fields, vals, relative=e.flag("relative")))
+        labels.append(e.where)
+    for e in top.tables("random"):
+        fields = e.fields()
+        name = e.string("dist", None)
+        if name not in _DISTRIBUTIONS:
+            raise ValueError(f"{e.where}: dist must be one of {sorted(_DISTRIBUTIONS)}, got {_describe(name)}")
+        cls = _DISTRIBUTIONS[name]
+        names = [f.name for f in dataclasses.fields(cls)]
+        e.unknown(("field", "fields", "dist", *names, "relative", "shared"), f" ({name}: parameters {names})")
+        args = {k: e.number(k) for k in names if k in e.data}
+        try:
+            dist = cls(**args)
+        except TypeError:
+            need = [f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING]
+            raise ValueError(f"{e.where}: {name} needs {need}, got {sorted(args)}") from None
+        dims.append(random(fields, dist, relative=e.flag("relative"), shared=e.flag("shared")))
+        labels.append(e.where)
+    for e in top.tables("values"):
+        fields = e.fields()
+        vals = e.numbers("values", None)
+        if vals is None:
+            raise ValueError(f"{e.where}: needs values = [...]")
+        e.unknown(("field", "fields", "values", "relative"))
+        dims.append(values(fields, vals, relative=e.flag("relative")))
+        labels.append(e.where)
+    ref = _Table(top.get("reference", {"kind": "paper"}), "[reference]")
+    reference = {"kind": ref.string("kind", "paper")}
+    for k, v in ref.data.items():
+        if k == "kind":
+            continue
+        if isinstance(v, list):
+            reference[k] = ref.numbers(k)
+        elif _is_number(v):
+            reference[k] = float(v)
+        else:
+            raise ValueError(f"[reference] {k} must be a number or a list of numbers, got {_describe(v)}")
+    # base_values checks these tables' names and types (with units), for TOML and Python alike.
+    base_params = _Table(top.get("base", {}), "[base]").data
+    base_gains = _Table(top.get("gains", {}), "[gains]").data
+    spec = Sweep(
+        dimensions=tuple(dims),
+        n=top.integer("n", None),
+        seed=top.integer("seed", 0),
+        base=base_params,
+        base_gains=base_gains,
+        controllers=tuple(top.strings("controllers", ["switched"])),
+        reference=reference,
+        dtype=top.string("dtype", "float64"),
+        name=top.string("name", "sweep"),
+        **options,
+    )
+    return spec, labels
+
+
+def from_toml_dict(doc: Mapping[str, Any], source: str | None = None) -> Sweep:
     """Build a :class:`Sweep` from a parsed TOML document (see ``studies/configs``).
 
     Layout::
@@ -705,96 +1158,43 @@ def from_toml_dict(doc: Mapping[str, Any]) -> Sweep:
         [[grid]]      fields (or field), values | linspace = [a, b, k] | geomspace = [a, b, k], relative
         [[random]]    fields, dist = uniform | normal | lognormal, its parameters, relative, shared
         [[values]]    fields, values, relative
+
+    The definition, the resolved base point and every sample row are checked here, so a
+    loaded sweep is one that runs.
+
+    Args:
+        doc: the parsed document.
+        source: the file it came from; every error message then starts with it.
+
+    Raises:
+        ValueError: naming the table (``[simulation]``, ``[[random]] #2``, ...), the key
+            and, with ``source``, the file.
     """
-    unknown = set(doc) - _TOP_KEYS
-    if unknown:
-        raise ValueError(f"sweep TOML: unknown key(s) {sorted(unknown)}; allowed: {sorted(_TOP_KEYS)}")
-    sim = dict(doc.get("simulation", {}))
-    bad = set(sim) - _SIM_KEYS
-    if bad:
-        raise ValueError(f"sweep TOML [simulation]: unknown key(s) {sorted(bad)}; allowed: {sorted(_SIM_KEYS)}")
-    dims: list[Dimension] = []
-    for i, e in enumerate(doc.get("grid", [])):
-        e = dict(e)
-        fields = _toml_fields(e, f"[[grid]] {i}")
-        given = [k for k in ("values", "linspace", "geomspace") if k in e]
-        if len(given) != 1:
-            raise ValueError(f"[[grid]] {i}: give exactly one of values, linspace = [a, b, k], geomspace = [a, b, k]")
-        if given[0] == "values":
-            vals = np.asarray(e.pop("values"), dtype=float)
-        else:
-            spec3 = e.pop(given[0])
-            if len(spec3) != 3 or int(spec3[2]) != spec3[2] or spec3[2] < 1:
-                raise ValueError(f"[[grid]] {i}: {given[0]} needs [start, stop, count >= 1], got {spec3}")
-            if given[0] == "geomspace" and not (spec3[0] > 0 and spec3[1] > 0):
-                raise ValueError(f"[[grid]] {i}: geomspace needs start, stop > 0, got {spec3}")
-            fn = np.linspace if given[0] == "linspace" else np.geomspace
-            vals = fn(float(spec3[0]), float(spec3[1]), int(spec3[2]))
-        _no_extra(e, {"relative"}, f"[[grid]] {i}")
-        dims.append(grid(fields, vals, relative=e.get("relative", False)))
-    for i, e in enumerate(doc.get("random", [])):
-        e = dict(e)
-        fields = _toml_fields(e, f"[[random]] {i}")
-        name = e.pop("dist", None)
-        if name not in _DISTRIBUTIONS:
-            raise ValueError(f"[[random]] {i}: dist must be one of {sorted(_DISTRIBUTIONS)}, got {name!r}")
-        cls = _DISTRIBUTIONS[name]
-        names = [f.name for f in dataclasses.fields(cls)]
-        args = {k: e.pop(k) for k in list(e) if k in names}
-        _no_extra(e, {"relative", "shared"}, f"[[random]] {i} ({name}: parameters {names})")
-        try:
-            dist = cls(**{k: float(v) for k, v in args.items()})
-        except TypeError as err:
-            raise ValueError(f"[[random]] {i}: {name} needs {names}: {err}") from None
-        dims.append(random(fields, dist, relative=e.get("relative", False), shared=e.get("shared", False)))
-    for i, e in enumerate(doc.get("values", [])):
-        e = dict(e)
-        fields = _toml_fields(e, f"[[values]] {i}")
-        if "values" not in e:
-            raise ValueError(f"[[values]] {i}: needs values = [...]")
-        vals = e.pop("values")
-        _no_extra(e, {"relative"}, f"[[values]] {i}")
-        dims.append(values(fields, vals, relative=e.get("relative", False)))
-    ref = dict(doc.get("reference", {"kind": "paper"}))
-    ref.setdefault("kind", "paper")
-    spec = Sweep(
-        dimensions=tuple(dims),
-        n=doc.get("n"),
-        seed=int(doc.get("seed", 0)),
-        base={k: float(v) for k, v in dict(doc.get("base", {})).items()},
-        base_gains=dict(doc.get("gains", {})),
-        controllers=tuple(doc.get("controllers", ("switched",))),
-        reference=ref,
-        dtype=str(doc.get("dtype", "float64")),
-        name=str(doc.get("name", "sweep")),
-        **{k: (float(v) if k not in ("method", "contact_law", "metrics_every") else v) for k, v in sim.items()},
-    )
-    validate(spec)
+    try:
+        spec, labels = _from_toml(doc)
+        sample_table(spec, labels)
+    except ValueError as err:
+        if source is None:
+            raise
+        raise ValueError(f"{source}: {err}") from None
     return spec
 
 
-def _toml_fields(e: dict, where: str) -> tuple[str, ...]:
-    if ("field" in e) == ("fields" in e):
-        raise ValueError(f"{where}: give field = \"NAME\" or fields = [\"NAME\", ...]")
-    return _fields_tuple(e.pop("field") if "field" in e else e.pop("fields"))
-
-
-def _no_extra(e: dict, allowed: set, where: str) -> None:
-    extra = set(e) - allowed
-    if extra:
-        raise ValueError(f"{where}: unknown key(s) {sorted(extra)}")
-
-
 def load_toml(path: str) -> Sweep:
-    """Read and validate a sweep definition from a TOML file."""
+    """Read and validate a sweep definition from a TOML file.
+
+    Raises:
+        OSError: the file cannot be read (missing, a folder, no permission).
+        ValueError: invalid TOML or an invalid definition; the message starts with ``path``.
+    """
     import tomllib
 
     with open(path, "rb") as fh:
         try:
             doc = tomllib.load(fh)
-        except tomllib.TOMLDecodeError as err:
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ValueError(f"{path}: invalid TOML: {err}") from None
-    return from_toml_dict(doc)
+    return from_toml_dict(doc, source=path)
 
 
 # --------------------------------------------------------------------------------------
@@ -808,6 +1208,32 @@ def segment_starts(spec: Sweep) -> tuple[float, ...]:
 
     return reference_segments(make_reference(spec.reference, dtype=np.float64), spec.t_final)
 
+
+
+def check_run_options(spec: Sweep, *, chunk_size: Any = None, trajectories_every: Any = None,
+                      max_chunks: Any = None, memory_budget: Any = 1, lanes: int = 16) -> None:
+    """Check a run's options against its sweep, before any compute; ``ValueError`` if invalid.
+
+    Args:
+        spec: the (valid) sweep.
+        chunk_size: None or a positive multiple of ``lanes`` [samples].
+        trajectories_every: None or an int >= 1, a multiple of ``spec.metrics_every``
+            dividing the ``spec.n_steps`` steps [steps].
+        max_chunks: None or an int >= 1.
+        memory_budget: a finite number > 0 [bytes].
+        lanes: the per-device batch multiple (``jaxsim.sweep.LANES``).
+    """
+    if trajectories_every is not None and not (
+            _is_int(trajectories_every) and trajectories_every >= 1 and trajectories_every % spec.metrics_every == 0
+            and spec.n_steps % trajectories_every == 0):
+        raise ValueError(f"trajectories_every must be a multiple of metrics_every ({spec.metrics_every}) "
+                         f"dividing the {spec.n_steps} steps, got {_describe(trajectories_every)}")
+    if chunk_size is not None and not (_is_int(chunk_size) and chunk_size >= lanes and chunk_size % lanes == 0):
+        raise ValueError(f"chunk_size must be a positive multiple of {lanes}, got {_describe(chunk_size)}")
+    if max_chunks is not None and not (_is_int(max_chunks) and max_chunks >= 1):
+        raise ValueError(f"max_chunks must be an integer >= 1 (None: every chunk), got {_describe(max_chunks)}")
+    if not (_is_number(memory_budget) and math.isfinite(memory_budget) and memory_budget > 0):
+        raise ValueError(f"memory_budget must be a finite number > 0 [bytes], got {_describe(memory_budget)}")
 
 
 def chunk_plan(spec: Sweep, chunk_size: int) -> list[tuple[int, int]]:

@@ -3,8 +3,10 @@
 Define which fields of ``Params`` / ``Gains`` vary (grids, explicit values, seeded
 distributions), run them in memory-bounded chunks sharded over the local devices, and get
 one row per sample with its metrics. With an output directory the sweep is resumable
-(atomic chunk files), can be split into shards for several machines, or run as Dask
-tasks.
+(atomic, checksummed chunk files), can be split into shards for several machines, or run
+as Dask tasks. The directory is locked while a run writes it, resumes only the same
+sweep (``fingerprint_inputs``: resolved parameters, gains, reference, options, package
+version), and a directory jaxsim did not create is never written into.
 
 Example::
 
@@ -49,6 +51,7 @@ from ._sweep_spec import Uniform as Uniform
 from ._sweep_spec import Values as Values
 from ._sweep_spec import base_values as base_values
 from ._sweep_spec import chunk_plan as chunk_plan
+from ._sweep_spec import fingerprint_inputs as fingerprint_inputs
 from ._sweep_spec import from_toml_dict as from_toml_dict
 from ._sweep_spec import grid as grid
 from ._sweep_spec import load_toml as load_toml
