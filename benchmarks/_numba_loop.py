@@ -48,10 +48,11 @@ def _field(th, om, thp, omp, i_d, i_a, q, xf, r, c):
     v_d = min(max(v_d_cmd, -V_d_max), V_d_max)
     v_a = min(max(v_a_cmd, -V_a_max), V_a_max)
     dq = 0.0 if (abs(v_d_cmd) > V_d_max and e * v_d_cmd > 0.0) else e
-    d_om = (mgl * math.sin(th) - tau2 + K2a * i_a) / inertia
-    d_omp = (K2d * i_d + tau2 / n) / J_p
-    d_id = (v_d - R_d * i_d - K1d * omp) / L_d
-    d_ia = (v_a - R_a * i_a - K1a * om) / L_a
+    # Products with reciprocals, as jaxsim._plant.plant_rhs writes its divisions.
+    d_om = (mgl * math.sin(th) - tau2 + K2a * i_a) * (1.0 / inertia)
+    d_omp = (K2d * i_d + tau2 * (1.0 / n)) * (1.0 / J_p)
+    d_id = (v_d - R_d * i_d - K1d * omp) * (1.0 / L_d)
+    d_ia = (v_a - R_a * i_a - K1a * om) * (1.0 / L_a)
     return om, d_om, omp, d_omp, d_id, d_ia, dq, derivative
 
 
@@ -109,7 +110,7 @@ def _constants(p: np.ndarray, g: np.ndarray) -> np.ndarray:
      V_max_d, V_max_a) = (float(v) for v in p)
     n = r1 / r2
     return np.array([
-        n, B / r2, K * r1 * r2, C * r1 * r2, m * l**2 + J_B + J_s, m * grav * l, K2a, K2d, J_p,
+        n, B * (1.0 / r2), K * r1 * r2, C * r1 * r2, m * l**2 + J_B + J_s, m * grav * l, K2a, K2d, J_p,
         R_d, L_d, K1d, R_a, L_a, K1a, V_max_d, V_max_a, *(float(v) for v in g),
     ], dtype=np.float64)
 
@@ -136,3 +137,32 @@ def simulate_numba(param_vector: np.ndarray, gain_vector: np.ndarray, ref_steps:
         raise ValueError(f"save_every = {save_every} does not divide the {ref_steps.shape[0]} steps")
     z0 = np.zeros(8) if z0 is None else np.asarray(z0, dtype=np.float64)
     return _run(_constants(param_vector, gain_vector), ref_steps, z0, float(dt), int(save_every), float(threshold))
+
+
+@numba.njit(parallel=True, cache=True)
+def _run_batch(cs, ref_steps, z0, dt, save_every, threshold):
+    n = cs.shape[0]
+    zs = np.empty((n, ref_steps.shape[0] // save_every + 1, 8))
+    diverged = np.zeros(n, np.bool_)
+    for k in numba.prange(n):  # one trajectory per iteration, spread over the threads
+        z, d = _run(cs[k], ref_steps, z0, dt, save_every, threshold)
+        zs[k] = z
+        diverged[k] = d
+    return zs, diverged
+
+
+def simulate_numba_batch(param_vector: np.ndarray, gain_vectors: np.ndarray, ref_steps: np.ndarray, dt: float, *,
+                         save_every: int = 1, threshold: float = 1e6):
+    """Many runs at once, ``numba.prange`` over the runs on all cores (``NUMBA_NUM_THREADS``).
+
+    Args:
+        param_vector: (21,) parameters (shared by the runs).
+        gain_vectors: (n, 10) gains of each run, as ``simulate_numba``'s.
+        ref_steps, dt, save_every, threshold: as ``simulate_numba``.
+
+    Returns:
+        ``(zs, diverged)`` with a leading run axis.
+    """
+    ref_steps = np.ascontiguousarray(ref_steps, dtype=np.float64)
+    cs = np.stack([_constants(param_vector, g) for g in np.asarray(gain_vectors)])
+    return _run_batch(cs, ref_steps, np.zeros(8), float(dt), int(save_every), float(threshold))

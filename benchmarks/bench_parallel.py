@@ -1,23 +1,24 @@
-"""Using the whole machine from user code: both cores, and a batch that stays in cache.
+"""Using the whole machine: jaxsim's default path (one device per core, lane blocks) against numba.
 
-The profile of the batched run (bench_roofline.py, bench_throughput.py's cpu_over_wall)
-shows two things a user can act on without touching the simulator:
+Measures, in one run of this script (each configuration in its own child process where
+the device setup must precede JAX; ratios are of numbers taken minutes apart on the same
+machine, so the load of other processes shows in ``load_average``):
 
-* XLA's CPU backend runs the step loop on one core: ``cpu_over_wall`` stays near 1.
-  Giving XLA one host device per core (``XLA_FLAGS=--xla_force_host_platform_device_count``)
-  and splitting the batch over them with ``jax.shard_map`` runs one loop per core; the
-  runs are independent, so no communication is needed.
-* Per step, every kernel streams (8, batch) arrays; at batch 4096 the working set of a
-  step (a dozen such arrays, 256 KiB each in float64) no longer fits the 2 MiB L2 cache.
-  ``jax.lax.map`` over chunks of the batch (whole 20 s runs of ``chunk`` trajectories, one
-  chunk after another) keeps it there.
+* the default scenario (20 s at dt = 1 ms, final state only, float64) at batch 4096:
+  - jaxsim's default path (all local devices, one per core since ``import jaxsim``,
+    cache-sized lane blocks);
+  - one device with XLA's own threads, unblocked (``JAXSIM_CPU_DEVICES=0``), at batch
+    4096 and 1024: the path before the devices were split;
+  - the same process pinned to one core (``os.sched_setaffinity``);
+  - two devices without blocks, at batch 4096 and 2048;
+  - the default path in float32;
+* numba: the scalar RK4 loop on one thread, and ``prange`` over the runs on all cores;
+* per-lane throughput of the default path from batch 1024 to 65536 (5 s runs);
+* the lane block size: the default path at batch 8192 with blocks of 256 ... 4096 lanes,
+  float64 and float32;
+* one unbatched run (the README's first example): the default path against one device.
 
-This script re-runs itself in a child process with the device-count flag, then times the
-forward run of the default scenario at batch 4096 four ways (plain, chunked, sharded over
-the cores, both), checks that all four give the same RMSEs, and times the numba scalar
-loop in the same process for the ratio.
-
-    python benchmarks/bench_parallel.py            # full sizes (a few minutes)
+    python benchmarks/bench_parallel.py            # full sizes (~15 min)
     python benchmarks/bench_parallel.py --smoke
 """
 
@@ -27,126 +28,165 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-FLAG = "--xla_force_host_platform_device_count"
-FULL = dict(batch=4096, chunks=[256, 512], t_final=20.0, repeats=3, numba_runs=16)
-SMOKE = dict(batch=8, chunks=[2], t_final=0.02, repeats=1, numba_runs=2)
+FULL = dict(batch=4096, t_final=20.0, repeats=3, numba_runs=16, numba_prange_runs=256,
+            scaling=[1024, 4096, 16384, 65536], scaling_t_final=5.0, blocks=[256, 512, 1024, 2048, 4096],
+            block_batch=8192, block_t_final=5.0)
+SMOKE = dict(batch=32, t_final=0.02, repeats=1, numba_runs=2, numba_prange_runs=4, scaling=[32, 64],
+             scaling_t_final=0.02, blocks=[16, 32], block_batch=64, block_t_final=0.02)
 
 
-def _respawn(argv: list[str]) -> int:
-    """Run this script again with one XLA host device per core (the flag must precede JAX)."""
-    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" {FLAG}={n}").strip()
-    return subprocess.call([sys.executable, str(Path(__file__).resolve()), *argv, "--child"], env=env)
-
-
-def child(argv: list[str]) -> dict:
-    import _common as C  # noqa: I001 (after the flag is in the environment)
+def measure(cfg: dict, what: str) -> dict:
+    """One measurement in this process (the device setup was made by the parent)."""
+    import _common as C  # noqa: I001
 
     import jax
     import numpy as np
-    from jax.sharding import Mesh, PartitionSpec as P
 
-    from _numba_loop import simulate_numba
-    from jaxsim import Gains
+    import jaxsim
 
-    parser = C.base_parser(__doc__.split("\n\n")[0])
-    parser.add_argument("--child", action="store_true", help=argparse_hidden())
-    args = parser.parse_args(argv)
-    cfg = SMOKE if args.smoke else FULL
-    repeats = args.repeats or cfg["repeats"]
-    load_start = C.load_average()
-    devices = jax.devices()
-    batch, t_final = cfg["batch"], cfg["t_final"]
-    n_steps = round(t_final / C.DT)
-    params, gains = C.default_scenario(batch, "float64")
-    one = C.forward_fn(t_final=t_final)
+    def timed(batch, dtype, t_final, **options):
+        params, gains = C.default_scenario(batch, dtype)
+        n = round(t_final / C.DT)
 
-    def chunked(chunk):
         def f(params, gains):
-            n = gains.kp.shape[0] // chunk
-            ks = [a.reshape(n, chunk, 3) for a in (gains.kp, gains.ki, gains.kd)]
-            out = jax.lax.map(lambda k: one(params, Gains(kp=k[0], ki=k[1], kd=k[2], N=gains.N)), ks)
-            return out.reshape(-1)
-        return f
+            return jaxsim.simulate(params, gains, t_final=t_final, dt=C.DT, save_every=n, **options).x[..., -1, 0]
 
-    mesh = Mesh(np.array(devices), ("batch",))
+        r = C.compile_and_time(f, params, gains, repeats=cfg["repeats"])
+        out = np.asarray(r.pop("compiled")(params, gains))
+        return {"batch": batch, "dtype": dtype, "steps": n, "run_s": r["min_s"], "compile_s": r["compile_s"],
+                "cpu_over_wall": r["cpu_s"] / r["min_s"], "steps_per_s": batch * n / r["min_s"],
+                "devices": len(options.get("devices") or jax.local_devices()), "final_theta1": out.tolist()}
 
-    def sharded(f):
-        specs_p = jax.tree_util.tree_map(lambda _: P(), params)
-        specs_g = Gains(kp=P("batch", None), ki=P("batch", None), kd=P("batch", None), N=P())
-        # check_vma=False: simulate starts its scan carry from constants (zeros), which
-        # shard_map's varying-axis check would want cast to "varying" first; every shard's
-        # runs are independent, so there is nothing to check.
-        return jax.shard_map(f, mesh=mesh, in_specs=(specs_p, specs_g), out_specs=P("batch"), check_vma=False)
+    one = jax.local_devices()[:1]
+    b, tf = cfg["batch"], cfg["t_final"]
+    if what == "default":
+        rows = [dict(config="default path", **timed(b, "float64", tf)),
+                dict(config="default path, float32", **timed(b, "float32", tf))]
+        rows += [dict(config="default path, no lane blocks", **timed(b, "float64", tf, lane_block=0))]
+        rows += [dict(config="default path, two devices, batch / 2", **timed(b // 2, "float64", tf, lane_block=0))]
+        for n in cfg["scaling"]:
+            rows.append(dict(config="scaling", **timed(n, "float64", cfg["scaling_t_final"])))
+        for dtype in ("float64", "float32"):
+            for lb in cfg["blocks"]:
+                rows.append(dict(config="lane block", lane_block=lb,
+                                 **timed(cfg["block_batch"], dtype, cfg["block_t_final"], lane_block=lb)))
+        # One unbatched run: the default path and one device (the same path: no lanes).
+        p, g = jaxsim.Params.default(), jaxsim.Gains.default()
+        for label, opts in (("unbatched, default", {}), ("unbatched, one device", {"devices": one})):
+            r = C.compile_and_time(lambda p, g, o=opts: jaxsim.simulate(p, g, t_final=tf, dt=C.DT, **o).x,
+                                   p, g, repeats=cfg["repeats"])
+            rows.append({"config": label, "run_s": r["min_s"], "compile_s": r["compile_s"]})
+        return {"rows": rows}
+    if what in ("one_device", "pinned"):
+        rows = [dict(config=f"{what.replace('_', ' ')}, XLA threads" if what == "one_device" else "one device, pinned to one core",
+                     **timed(b, "float64", tf, devices=one, lane_block=0))]
+        if what == "one_device":
+            rows.append(dict(config="one device, XLA threads, batch / 4", **timed(b // 4, "float64", tf, devices=one,
+                                                                                lane_block=0)))
+        return {"rows": rows}
+    if what == "numba":
+        from _numba_loop import simulate_numba, simulate_numba_batch
 
-    configs = {"plain": one}
-    for chunk in cfg["chunks"]:
-        configs[f"chunked {chunk}"] = chunked(chunk)
-    if len(devices) > 1:
-        configs[f"sharded over {len(devices)} devices"] = sharded(one)
-        for chunk in cfg["chunks"]:
-            if (batch // len(devices)) % chunk == 0:
-                configs[f"sharded over {len(devices)} devices + chunked {chunk}"] = sharded(chunked(chunk))
-    rows, ref_out = [], None
-    for name, f in configs.items():
-        r = C.compile_and_time(f, params, gains, repeats=repeats)
-        out = np.asarray(r["compiled"](params, gains))
-        ref_out = out if ref_out is None else ref_out
-        rows.append({"config": name, "run_s": r["min_s"], "steps_per_s": batch * n_steps / r["min_s"],
-                     "cpu_over_wall": r["cpu_s"] / r["min_s"], "compile_s": r["compile_s"],
-                     "max_abs_rmse_difference_to_plain": float(np.max(np.abs(out - ref_out)))})
-        C.say(f"{name}: {r['min_s']:.3f} s, {rows[-1]['steps_per_s'] / 1e6:.2f} M steps/s, "
-              f"cpu/wall {rows[-1]['cpu_over_wall']:.2f}")
-    for row in rows:
-        row["speedup_over_plain"] = rows[0]["run_s"] / row["run_s"]
+        import time
 
-    # numba, same process, for the ratio.
-    ref_steps = C.paper_reference_steps(n_steps, C.DT)
-    pv = C.param_vector(params)
-    simulate_numba(pv, C.gain_vector(C.gains_row(gains, 0)), ref_steps, C.DT, save_every=C.SAVE_EVERY)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for j in range(cfg["numba_runs"]):
-            simulate_numba(pv, C.gain_vector(C.gains_row(gains, j)), ref_steps, C.DT, save_every=C.SAVE_EVERY)
-        times.append(time.perf_counter() - t0)
-    numba_sps = cfg["numba_runs"] * n_steps / min(times)
-    for row in rows:
-        row["ratio_to_numba"] = row["steps_per_s"] / numba_sps
-    best = max(rows, key=lambda r: r["steps_per_s"])
-    C.say(f"numba {numba_sps / 1e6:.2f} M steps/s; best jaxsim configuration ({best['config']}) "
-          f"{best['ratio_to_numba']:.2f}x numba")
-    md = (f"Forward run + RMSE, default scenario, batch {batch}, {n_steps} steps, float64, {len(devices)} XLA host "
-          f"device(s) ({FLAG}). numba: {numba_sps / 1e6:.2f} M steps/s (1 thread, same process).\n\n"
-          + C.md_table(rows, ["config", "run_s", "steps_per_s", "speedup_over_plain", "ratio_to_numba",
-                              "cpu_over_wall", "compile_s", "max_abs_rmse_difference_to_plain"]))
-    payload = {"config": cfg, "smoke": args.smoke, "load_average_start": load_start, "devices": len(devices),
-               "rows": rows, "numba_steps_per_s": numba_sps, "numba_times_s": times, "best": best}
-    C.write_results("bench_parallel", payload, args.out, md)
-    return payload
+        params, gains = C.default_scenario(cfg["numba_prange_runs"], "float64")
+        n = round(tf / C.DT)
+        ref = C.paper_reference_steps(n, C.DT)
+        pv = C.param_vector(params)
+        gv = np.stack([C.gain_vector(C.gains_row(gains, j)) for j in range(cfg["numba_prange_runs"])])
+        simulate_numba(pv, gv[0], ref[:10], C.DT, save_every=10)  # compile
+        simulate_numba_batch(pv, gv[:2], ref[:10], C.DT, save_every=10)
+        best1 = bestp = float("inf")
+        for _ in range(cfg["repeats"]):
+            t0 = time.perf_counter()
+            for j in range(cfg["numba_runs"]):
+                simulate_numba(pv, gv[j], ref, C.DT, save_every=n)
+            best1 = min(best1, time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            simulate_numba_batch(pv, gv, ref, C.DT, save_every=n)
+            bestp = min(bestp, time.perf_counter() - t0)
+        import numba
+
+        return {"rows": [
+            {"config": "numba, one thread", "runs": cfg["numba_runs"], "steps": n, "run_s": best1,
+             "steps_per_s": cfg["numba_runs"] * n / best1},
+            {"config": f"numba prange, {numba.get_num_threads()} threads", "runs": cfg["numba_prange_runs"],
+             "steps": n, "run_s": bestp, "steps_per_s": cfg["numba_prange_runs"] * n / bestp},
+        ]}
+    raise ValueError(what)
 
 
-def argparse_hidden():
-    import argparse
-
-    return argparse.SUPPRESS
+def _child(what: str, cfg_name: str, env: dict, pin: bool = False) -> dict:
+    """Run ``measure`` in a fresh process with ``env`` (and pinned to one core)."""
+    argv = [sys.executable, str(Path(__file__).resolve()), "--child", what, cfg_name] + (["--pin"] if pin else [])
+    proc = subprocess.run(argv, env=env, capture_output=True, text=True)
+    if proc.returncode:
+        raise RuntimeError(f"{what}: {proc.stderr[-3000:]}")
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("@@"))
+    return json.loads(line[2:])
 
 
 def main(argv=None) -> dict:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--child" in argv:
-        return child(argv)
-    rc = _respawn(argv)
-    if rc:
-        raise RuntimeError(f"bench_parallel child process failed with exit code {rc}")
-    out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else HERE / "results"
-    return json.loads((out / "bench_parallel.json").read_text())
+    import _common as C  # noqa: I001
+
+    args = C.base_parser(__doc__.split("\n\n")[0]).parse_args(argv)
+    cfg_name = "SMOKE" if args.smoke else "FULL"
+    cfg = SMOKE if args.smoke else FULL
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXSIM_CPU_DEVICES")}
+    rows = []
+    C.say("numba, one thread and prange ...")
+    rows += _child("numba", cfg_name, base)["rows"]
+    C.say("jaxsim default path ...")
+    rows += _child("default", cfg_name, base)["rows"]
+    C.say("jaxsim one device, XLA threads ...")
+    rows += _child("one_device", cfg_name, {**base, "JAXSIM_CPU_DEVICES": "0"})["rows"]
+    C.say("jaxsim one device, pinned ...")
+    rows += _child("pinned", cfg_name, {**base, "JAXSIM_CPU_DEVICES": "0"}, pin=True)["rows"]
+    by = {r["config"]: r for r in rows}
+    numba1 = by["numba, one thread"]["steps_per_s"]
+    numbap = next(r for r in rows if r["config"].startswith("numba prange"))["steps_per_s"]
+    default = by["default path"]
+    ref_final = default.pop("final_theta1")
+    for r in rows:
+        final = r.pop("final_theta1", None)
+        if "steps_per_s" in r:
+            r["vs_numba_1thread"] = r["steps_per_s"] / numba1
+            r["vs_numba_prange"] = r["steps_per_s"] / numbap
+        if final is not None and r.get("batch") == default["batch"] and r.get("dtype") == "float64":
+            # The same runs whatever the devices and blocks: bit for bit.
+            r["same_bits_as_default"] = final == ref_final
+    scaling = [r for r in rows if r["config"] == "scaling"]
+    per_lane = [r["steps_per_s"] / r["batch"] for r in scaling]
+    summary = {
+        "default_vs_numba_1thread": default["vs_numba_1thread"],
+        "default_vs_numba_prange": default["vs_numba_prange"],
+        "float32_over_float64": by["default path, float32"]["steps_per_s"] / default["steps_per_s"],
+        "scaling_steps_per_s": {r["batch"]: r["steps_per_s"] for r in scaling},
+        "scaling_spread": (max(r["steps_per_s"] for r in scaling) / min(r["steps_per_s"] for r in scaling)
+                           if scaling else None),
+        "per_lane_note": per_lane and "steps/s of the whole batch: flat means throughput per lane is constant",
+        "best_lane_block": {dt: max((r for r in rows if r["config"] == "lane block" and r["dtype"] == dt),
+                                    key=lambda r: r["steps_per_s"])["lane_block"] for dt in ("float64", "float32")},
+        "unbatched_default_over_one_device": by["unbatched, default"]["run_s"] / by["unbatched, one device"]["run_s"],
+    }
+    cols = ["config", "batch", "dtype", "devices", "lane_block", "steps", "run_s", "compile_s", "steps_per_s",
+            "cpu_over_wall", "vs_numba_1thread", "vs_numba_prange", "same_bits_as_default"]
+    md = ("Default scenario (20 s at dt = 1 ms unless noted), final state only; each group in its own process, "
+          "minimum over repeats; the ratios are to numba's steps/s measured in this run.\n\n"
+          + C.md_table(rows, cols) + "\nSummary: " + json.dumps(summary, default=str) + "\n")
+    payload = {"smoke": bool(args.smoke), "config": cfg, "rows": rows, "summary": summary}
+    C.write_results("bench_parallel", payload, args.out, md)
+    print(md)
+    return payload
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:2] == ["--child"]:  # one group of measurements, in its own process
+        if "--pin" in sys.argv:  # before JAX starts its threads
+            os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        print("@@" + json.dumps(measure(globals()[sys.argv[3]], sys.argv[2])))
+    else:
+        main()

@@ -8,6 +8,12 @@ over frozen pytrees; docs/architecture.md says which module owns what.
 
 from importlib import metadata as _metadata
 
+# One JAX device per CPU core, before JAX's backends start (jaxsim creates no arrays at
+# import); skipped when the user decided otherwise (see jaxsim._devices).
+from ._devices import configure_cpu_devices as _configure_cpu_devices
+
+_configure_cpu_devices()
+
 # Parameters and gains
 from ._params import DEFAULT_GAINS_DESIGN as DEFAULT_GAINS_DESIGN
 from ._params import DEFAULT_GAINS_SOURCE as DEFAULT_GAINS_SOURCE

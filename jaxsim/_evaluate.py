@@ -156,11 +156,11 @@ class MetricsObserver:
     def block(self, state, samples: Sample, after):
         return self._fold(state, samples), None
 
-    def finish(self, state, stacked, last: Sample, t, ref, batch_shape, size):
+    def finish(self, state, stacked, last: Sample, n_samples):
         state = self._fold(state, last)
         g = state["glob"]
-        n = t.shape[0]
-        h = t[1] - t[0] if n > 1 else jnp.zeros((), t.dtype)
+        n = n_samples
+        h = state["h"]
         z, u, mode = last.z[0], last.u[0], last.mode[0]
         v_d, v_a, i_d, i_a = u[0], u[1], z[4], z[5]
         # Trapezoid integrals: h (sum of the samples' values, the first halved) less half
@@ -180,10 +180,10 @@ class MetricsObserver:
         for k in range(len(self.starts)):
             for i, field in enumerate(STEP_FIELDS):
                 out[f"seg{k}_{field}"] = state["out"][i, k]
-        out = _with_flags(out, last.bad[0], self.starts)
-        if batch_shape:
-            out = {k: v.reshape(batch_shape) for k, v in out.items()}
-        return out
+        return _with_flags(out, last.bad[0], self.starts)
+
+    def assemble(self, lanes, t, ref, batch_shape):
+        return {k: v.reshape(batch_shape) for k, v in lanes.items()} if batch_shape else lanes
 
     # -- folding a block ----------------------------------------------------------------
 

@@ -29,7 +29,8 @@ def mesh_deflections(theta1, omega1, theta_p, omega_p, params):
     n = params.r1 / params.r2
     r3 = n * theta1 - theta_p
     r3dot = n * omega1 - omega_p
-    return r3, r3dot, r3 + params.B / params.r2
+    # The gap as a product with the reciprocal: see the note in _plant.plant_rhs.
+    return r3, r3dot, r3 + params.B * (1.0 / params.r2)
 
 
 def select_mode(p, if_positive, if_gap, if_negative):
@@ -94,6 +95,7 @@ def mode_weights(r3, r4, temperature):
     Returns:
         ``(w0, w1, w2)``, each broadcast to the shape of ``r3``.
     """
-    w0 = jax.nn.sigmoid(r3 / temperature)
-    w2 = jax.nn.sigmoid(-r4 / temperature)
+    inv = 1.0 / temperature  # a product, as in _plant.plant_rhs
+    w0 = jax.nn.sigmoid(r3 * inv)
+    w2 = jax.nn.sigmoid(-r4 * inv)
     return w0, 1.0 - w0 - w2, w2

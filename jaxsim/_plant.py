@@ -73,14 +73,18 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
     tau2 = mesh_torque(r3, r3dot, r4, p, params, contact_law, weights)
     n = params.r1 / params.r2
     # Erratum 3: one rigid shaft, one inertia. Erratum 2: gravity in every mode.
+    # Divisions by parameters are written as products with the reciprocal: XLA rewrites
+    # x / c into x * (1 / c) when c is a broadcast scalar but not when c is per lane, so
+    # the plain quotient rounds differently as a parameter is shared or batched (and as a
+    # batch is sharded over devices); the explicit reciprocal rounds the same everywhere.
     inertia = params.m * params.l**2 + params.J_B + params.J_s
     gravity = params.m * params.g * params.l * jnp.sin(theta1)
-    d_omega1 = (gravity - tau2 + params.K2a * i_a) / inertia  # erratum 1: -tau2
-    d_omega_p = (params.K2d * i_d + tau2 / n) / params.J_p  # erratum 1: +tau2/n
+    d_omega1 = (gravity - tau2 + params.K2a * i_a) * (1.0 / inertia)  # erratum 1: -tau2
+    d_omega_p = (params.K2d * i_d + tau2 * (1.0 / n)) * (1.0 / params.J_p)  # erratum 1: +tau2/n
     # Erratum 4: back-EMF is proportional to speed.
-    d_i_d = (v_d - params.R_d * i_d - params.K1d * omega_p) / params.L_d
+    d_i_d = (v_d - params.R_d * i_d - params.K1d * omega_p) * (1.0 / params.L_d)
     if anti_drive_connected:
-        d_i_a = (v_a - params.R_a * i_a - params.K1a * omega1) / params.L_a
+        d_i_a = (v_a - params.R_a * i_a - params.K1a * omega1) * (1.0 / params.L_a)
     else:
         d_i_a = jnp.zeros_like(d_i_d)
     return jnp.stack([omega1, d_omega1, omega_p, d_omega_p, d_i_d, d_i_a])

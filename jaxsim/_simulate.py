@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _devices
 from ._control import CONTROLLERS, controller_output
 from ._integrate import INTEGRATORS
 from ._modes import mesh_deflections, mode_from_deflection, mode_weights
@@ -158,6 +159,8 @@ def simulate(
     checkpoint: bool = False,
     divergence_threshold: float = 1e6,
     mode_temperature: Optional[float] = None,
+    devices: Optional[Any] = None,
+    lane_block: Optional[int] = None,
 ) -> Trajectory:
     """Simulate the closed loop: hybrid plant + switched (or drive-only) PID.
 
@@ -186,6 +189,14 @@ def simulate(
             smoothed blend ``mode_weights`` at this temperature T [rad of mesh deflection],
             in both the mesh torque and the controller (the recorded ``mode`` stays the
             hard one). Exact as T -> 0; for gradients across switches. Default: hard.
+        devices: the JAX devices a batch is sharded over (default: all local devices of
+            the default backend; on a CPU jaxsim makes one per core at import, see
+            ``jaxsim._devices``). ``jax.devices()[:1]`` keeps a run on one device.
+        lane_block: lanes per block within a device: each device runs its share of the
+            batch in blocks of this many lanes, one after the other, so that the working
+            set stays in cache (default: 1024 for float64, 2048 for float32 on a CPU;
+            unblocked on an accelerator); 0 for no blocks. A multiple of 16. Sharding and
+            blocking leave every run's numbers bit-identical.
 
     Returns:
         ``Trajectory`` with T = n_steps / save_every + 1 samples.
@@ -199,7 +210,8 @@ def simulate(
     setup = prepare(params, gains, reference, t_final=t_final, dt=dt, controller=controller, x0=x0,
                     controller_state0=controller_state0, method=method, save_every=save_every,
                     contact_law=contact_law, controller_period=controller_period, checkpoint=checkpoint,
-                    divergence_threshold=divergence_threshold, mode_temperature=mode_temperature)
+                    divergence_threshold=divergence_threshold, mode_temperature=mode_temperature,
+                    devices=devices, lane_block=lane_block)
     return run(setup, TrajectoryObserver(buffered=not checkpoint))
 
 
@@ -230,7 +242,8 @@ class Setup:
 
 def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAULT_DT, controller="switched",
             x0=None, controller_state0=None, method="rk4", save_every=1, contact_law="linear",
-            controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None) -> Setup:
+            controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None,
+            devices=None, lane_block=None) -> Setup:
     """Validate ``simulate``'s arguments (before any tracing) and canonicalise them."""
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
@@ -257,9 +270,15 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
     batch_shape = _leaf_batch_shape(params, gains, z0)
     arrays = (params, gains, reference, z0, jnp.asarray(dt, dtype=dtype), jnp.asarray(divergence_threshold, dtype=dtype),
               None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype))
+    devices = _devices.local_devices(devices)
+    if lane_block is None:
+        lane_block = _devices.default_lane_block(devices, np.dtype(dtype).itemsize)
+    elif not (isinstance(lane_block, (int, np.integer)) and lane_block >= 0 and lane_block % _devices.LANES == 0):
+        raise ValueError(f"lane_block must be 0 (no blocks) or a positive multiple of {_devices.LANES} lanes, "
+                         f"got {lane_block!r}")
     static = (("n_steps", n_steps), ("save_every", int(save_every)), ("controller", controller),
               ("contact_law", contact_law), ("method", method), ("sample_every", sample_every),
-              ("checkpoint", bool(checkpoint)))
+              ("checkpoint", bool(checkpoint)), ("devices", devices), ("lane_block", int(lane_block or 0) or None))
     return Setup(arrays, static, tuple(batch_shape), float(t_final), float(dt), np.dtype(dtype))
 
 
@@ -354,38 +373,46 @@ class TrajectoryObserver:
                  jax.lax.dynamic_update_slice(ms, jnp.moveaxis(mode, 0, -1), lead + (j0,)))
         return state, None
 
-    def finish(self, state, stacked, last: Sample, t, ref, batch_shape, size):
+    def finish(self, state, stacked, last: Sample, n_samples):
+        """The lanes' trajectories, lanes first: x (lanes, T, 6), c, u, mode, diverged."""
         if self.buffered:
             # The last block wrote the last sample (its "after" sample) in place: a write here,
             # outside the loop, would copy the whole buffer.
             xs, cs, us, ms = state
-            if batch_shape:  # (size, T, C) -> (*batch, T, C): a free reshape
-                xs, cs, us = (a.reshape(batch_shape + a.shape[-2:]) for a in (xs, cs, us))
-                ms = ms.reshape(batch_shape + ms.shape[-1:])
         else:
             zs, ms, us = (jnp.concatenate([a, b]) for a, b in zip(stacked, self._masked(last)))
-
-            def to_major(a):
-                # (T, C, size) -> (*batch, T, C); (T, size) -> (*batch, T).
-                if not batch_shape:
-                    return a
-                a = jnp.moveaxis(a, -1, 0)
-                return a.reshape(batch_shape + a.shape[1:])
-
-            zs, ms, us = to_major(zs), to_major(ms), to_major(us)
+            if zs.ndim == 3:  # (T, C, lanes) -> (lanes, T, C); (T, lanes) -> (lanes, T)
+                zs, us, ms = jnp.moveaxis(zs, -1, 0), jnp.moveaxis(us, -1, 0), jnp.moveaxis(ms, -1, 0)
             xs, cs = zs[..., :6], zs[..., 6:]
-        diverged = last.bad[0].reshape(batch_shape) if batch_shape else last.bad[0]
-        return Trajectory(t=t, x=xs, mode=ms, u=us, ref=ref, controller_state=cs, diverged=diverged)
+        return dict(x=xs, c=cs, u=us, mode=ms, diverged=last.bad[0])
+
+    def assemble(self, lanes, t, ref, batch_shape):
+        """The ``Trajectory``: lanes back to the batch shape (a free reshape)."""
+        shape = lambda a, trailing: a.reshape(batch_shape + a.shape[a.ndim - trailing:])
+        if batch_shape:
+            lanes = dict(x=shape(lanes["x"], 2), c=shape(lanes["c"], 2), u=shape(lanes["u"], 2),
+                         mode=shape(lanes["mode"], 1), diverged=shape(lanes["diverged"], 0))
+        return Trajectory(t=t, x=lanes["x"], mode=lanes["mode"], u=lanes["u"], ref=ref,
+                          controller_state=lanes["c"], diverged=lanes["diverged"])
 
 
 @functools.partial(
     jax.jit,
     static_argnames=("n_steps", "save_every", "controller", "contact_law", "method", "sample_every",
-                     "checkpoint", "batch_shape", "observer"),
+                     "checkpoint", "batch_shape", "observer", "devices", "lane_block"),
 )
 def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_steps, save_every, controller,
-             contact_law, method, sample_every, checkpoint, batch_shape, observer):
+             contact_law, method, sample_every, checkpoint, batch_shape, observer, devices, lane_block):
     size = math.prod(batch_shape)
+    n_saved = n_steps // save_every
+    t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
+    piecewise = bool(reference.piecewise_constant)
+    # The reference acting from each saved sample on (see _loop's ref_from).
+    ref = jax.vmap(lambda tk: reference(tk + 0.5 * dt) if piecewise else reference(tk))(t)
+    static = dict(n_steps=n_steps, save_every=save_every, controller=controller, contact_law=contact_law,
+                  method=method, sample_every=sample_every, checkpoint=checkpoint, observer=observer)
+    loop = functools.partial(_loop, reference=reference, dt=dt, threshold=threshold, temperature=temperature,
+                             **static)
 
     def to_minor(a, trailing=0):
         # (*batch, *trailing) -> (*trailing, size) ; unbatched leaves stay as they are.
@@ -398,8 +425,54 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
     p_in = jax.tree_util.tree_map(to_minor, params)
     g_in = Gains(kp=to_minor(gains.kp, 1), ki=to_minor(gains.ki, 1), kd=to_minor(gains.kd, 1), N=to_minor(gains.N))
     z0 = to_minor(z0, 1)
-    if batch_shape:
-        z0 = jnp.broadcast_to(z0 if z0.ndim == 2 else z0[:, None], (8, size))
+    if not batch_shape:
+        return observer.assemble(loop(p_in, g_in, z0), t, ref, batch_shape)
+    z0 = jnp.broadcast_to(z0 if z0.ndim == 2 else z0[:, None], (8, size))
+    shards, blocks, per_block = _devices.layout(size, len(devices), lane_block)
+    padded = shards * blocks * per_block
+    # Which leaves carry the lanes (last axis), and which are shared by every lane.
+    lanes = (p_in, g_in, z0)
+    batched = jax.tree_util.tree_map(lambda a, ndim0: a.ndim > ndim0, lanes,
+                                     (jax.tree_util.tree_map(lambda _: 0, p_in),
+                                      Gains(kp=1, ki=1, kd=1, N=0), 1))
+    leaves, treedef = jax.tree_util.tree_flatten(lanes)
+    flags = jax.tree_util.tree_leaves(batched)
+    # Pad with copies of the last lane: the padding repeats a real run and is dropped.
+    pad = lambda a: jnp.concatenate([a, jnp.repeat(a[..., -1:], padded - size, axis=-1)], axis=-1)
+    leaves = [pad(a) if f and padded > size else a for a, f in zip(leaves, flags)]
+
+    def run_lanes(*leaves_local):
+        """One device's share: its lanes in blocks, one after the other."""
+        def one_block(block_leaves):
+            it = iter(block_leaves)
+            full = [next(it) if f else a for a, f in zip(leaves_local, flags)]
+            return loop(*jax.tree_util.tree_unflatten(treedef, full))
+
+        moving = [a for a, f in zip(leaves_local, flags) if f]
+        if blocks == 1:
+            return one_block(moving)
+        # (..., blocks * per_block) -> (blocks, ..., per_block): lax.map runs the blocks in turn.
+        split = [jnp.moveaxis(a.reshape(a.shape[:-1] + (blocks, per_block)), -2, 0) for a in moving]
+        out = jax.lax.map(one_block, split)
+        return jax.tree_util.tree_map(lambda o: o.reshape((blocks * o.shape[1],) + o.shape[2:]), out)
+
+    if shards == 1:
+        out = run_lanes(*leaves)
+    else:
+        from jax.sharding import Mesh, PartitionSpec as P
+
+        mesh = Mesh(np.asarray(devices[:shards]), ("lanes",))
+        specs = tuple(P(*([None] * (a.ndim - 1)), "lanes") if f else P() for a, f in zip(leaves, flags))
+        # Each device simulates its lanes on its own: no collective; check_vma is off
+        # because the loop's carries are created inside the shard.
+        out = jax.shard_map(run_lanes, mesh=mesh, in_specs=specs, out_specs=P("lanes"), check_vma=False)(*leaves)
+    out = jax.tree_util.tree_map(lambda o: o[:size], out)
+    return observer.assemble(out, t, ref, batch_shape)
+
+
+def _loop(p_in, g_in, z0, *, reference, dt, threshold, temperature, n_steps, save_every, controller, contact_law,
+          method, sample_every, checkpoint, observer):
+    """The closed loop for one block of lanes (z0 (8, lanes) or (8,)): the observer's lane outputs."""
     step = INTEGRATORS[method]
     anti_drive = controller == "switched"
     piecewise = bool(reference.piecewise_constant)
@@ -509,7 +582,4 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
     (carry, obs), outs = jax.lax.scan(run_segment, state0, starts)
     outs = jax.tree_util.tree_map(lambda a: a.reshape((n_saved,) + a.shape[3:]), outs)
     # The last sample (t = t_final) has no step after it.
-    last = one(carry, n_saved)
-    t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
-    ref = jax.vmap(ref_from)(t)
-    return observer.finish(obs, outs, last, t, ref, batch_shape, size)
+    return observer.finish(obs, outs, one(carry, n_saved), n_saved + 1)

@@ -1,6 +1,7 @@
 """Running a sweep: chunked, sharded over devices, resumable, with per-sample metrics.
 
-The data path of one chunk (all inside one jitted, ``shard_map``-ped function):
+The data path of one chunk (one jitted function; ``evaluate`` shards it over the devices
+and blocks each device's share, as every batched call does):
 
     sample columns (b,) -> Params / Gains leaves with a batch axis -> evaluate (the
     closed loop with streamed metrics, batch-minor inside) -> per-sample metrics (b,)
@@ -36,6 +37,11 @@ from ._sweep_store import SweepResult, finish, merge_shards, metadata, open_out_
 LANES = 16
 """Per-device batches are multiples of this (see the module docstring)."""
 
+MAX_CHUNK_PER_DEVICE = 4096
+"""Samples per device in one chunk, at most: a chunk's metrics are O(samples) in memory and
+its device share runs in cache-sized lane blocks, so the cap only bounds the work lost to
+an interruption and the progress granularity."""
+
 DEFAULT_MEMORY_BUDGET = 512 << 20
 """Default memory budget of one chunk's computation [bytes] (512 MiB: 160 samples of the
 20 s default scenario; per-sample speed hardly depends on the chunk size above 16)."""
@@ -68,13 +74,13 @@ def auto_chunk_size(spec: Sweep, memory_budget: int = DEFAULT_MEMORY_BUDGET, n_d
     """Largest multiple of ``16 n_devices`` whose estimated memory fits the budget.
 
     Capped at one controller's block of samples (chunks never straddle two controllers),
-    rounded up to the lane multiple, and at 1024 samples per device; at least one lane
-    block per device, even if that exceeds the budget.
+    rounded up to the lane multiple, and at ``MAX_CHUNK_PER_DEVICE`` samples per device;
+    at least one lane block per device, even if that exceeds the budget.
     """
     unit = LANES * n_devices
     per = bytes_per_sample(spec, trajectories_every)
     k = max(1, int(memory_budget // (per * unit)))
-    k = min(k, max(1, math.ceil(spec.n_points * spec.n_draws / unit)), max(1, 1024 // LANES))
+    k = min(k, max(1, math.ceil(spec.n_points * spec.n_draws / unit)), max(1, MAX_CHUNK_PER_DEVICE // LANES))
     return k * unit
 
 
@@ -107,8 +113,8 @@ def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _St
                    segment_starts(spec), trajectories_every)
 
 
-def _chunk_metrics(cols, base_p, base_g, reference, st: _Static):
-    """Simulate one (device) batch of samples and reduce each run to its metrics (streamed).
+def _chunk_metrics(cols, base_p, base_g, reference, st: _Static, devices: tuple):
+    """Simulate one chunk of samples and reduce each run to its metrics (streamed).
 
     Args:
         cols: dict of (b,) sample values of the swept atomic fields [SI].
@@ -134,7 +140,7 @@ def _chunk_metrics(cols, base_p, base_g, reference, st: _Static):
         t_final=st.t_final, dt=st.dt, controller=st.controller, method=st.method, contact_law=st.contact_law,
         controller_period=st.controller_period, divergence_threshold=st.divergence_threshold,
         # x0 carries the batch axis, so the runs are batched even if only gains vary.
-        x0=jnp.zeros((b, 6), dtype),
+        x0=jnp.zeros((b, 6), dtype), devices=devices,
     )
     out = evaluate(params, gains, reference, segment_starts=st.starts, settling_threshold=st.settling_threshold,
                    save_every=st.metrics_every, **options)
@@ -148,17 +154,10 @@ def _chunk_metrics(cols, base_p, base_g, reference, st: _Static):
 
 @functools.lru_cache(maxsize=32)
 def _compiled(st: _Static, devices: tuple):
-    """The jitted chunk function for these static options, sharded over ``devices``."""
+    """The jitted chunk function for these static options; ``evaluate`` shards it over ``devices``."""
     import jax
-    from jax.sharding import Mesh, PartitionSpec as P
 
-    mesh = Mesh(np.array(devices), ("samples",))
-    fn = functools.partial(_chunk_metrics, st=st)
-    # Each device simulates its slice of the chunk on its own: no collective is needed, and
-    # check_vma is off because simulate's scan carries are created inside the shard.
-    sharded = jax.shard_map(fn, mesh=mesh, in_specs=(P("samples"), P(), P(), P()), out_specs=P("samples"),
-                            check_vma=False)
-    return jax.jit(sharded)
+    return jax.jit(functools.partial(_chunk_metrics, st=st, devices=devices))
 
 
 def _base_pytrees(spec: Sweep, dtype):

@@ -407,13 +407,13 @@ def test_progress_line_reports_rate_and_eta():
 def test_chunk_size_follows_memory_budget():
     spec = sw.Sweep(dimensions=(sw.random("B", sw.uniform(0, 1e-3)),), n=4096)
     # Streamed metrics: a sample costs a few KiB whatever the horizon, so a chunk reaches
-    # the 1024-run cap in a few MiB; stored trajectories cost per kept step.
+    # the 4096-run cap in a few tens of MiB; stored trajectories cost per kept step.
     small = sw.auto_chunk_size(spec, 1 << 20)
     big = sw.auto_chunk_size(spec, 4 << 20)
     assert small % 16 == 0 and big % 16 == 0 and small < big
     assert small * sw.bytes_per_sample(spec) <= 1 << 20
     assert sw.bytes_per_sample(spec) < 8 << 10
-    assert sw.auto_chunk_size(spec, 256 << 20) == 1024
+    assert sw.auto_chunk_size(spec, 256 << 20) == 4096
     with_traj = sw.auto_chunk_size(spec, 256 << 20, trajectories_every=1)
     assert with_traj < 128 and with_traj * sw.bytes_per_sample(spec, 1) <= 256 << 20
     assert sw.auto_chunk_size(spec, 1 << 30, n_devices=2) % 32 == 0
