@@ -322,11 +322,20 @@ def gains_row(gains: Gains, j: int = 0) -> Gains:
     return Gains(kp=gains.kp[j], ki=gains.ki[j], kd=gains.kd[j], N=gains.N)
 
 
-def param_vector(params: Params) -> np.ndarray:
-    """(21,) float64 parameter values in ``PARAM_FIELDS`` order (for the numba loop)."""
-    from jaxsim import PARAM_FIELDS
+# The numba loop implements the frictionless plant with these 21 parameters, in this order.
+NUMBA_PARAM_FIELDS = ("g", "m", "l", "J_B", "J_s", "J_p", "r1", "r2", "K", "C", "B", "R_d", "L_d", "K1d", "K2d",
+                      "R_a", "L_a", "K1a", "K2a", "V_max_d", "V_max_a")
 
-    return np.array([float(getattr(params, k)) for k in PARAM_FIELDS], dtype=np.float64)
+
+def param_vector(params: Params) -> np.ndarray:
+    """(21,) float64 parameter values in ``NUMBA_PARAM_FIELDS`` order (for the numba loop).
+
+    Raises ``ValueError`` for parameters the numba loop does not model (friction).
+    """
+    for k in ("b1", "bp", "Tc1", "Tcp"):
+        if np.any(np.asarray(getattr(params, k)) != 0):
+            raise ValueError(f"the numba loop is frictionless; got {k} = {getattr(params, k)}")
+    return np.array([float(getattr(params, k)) for k in NUMBA_PARAM_FIELDS], dtype=np.float64)
 
 
 def gain_vector(gains: Gains) -> np.ndarray:

@@ -120,7 +120,7 @@ def simulate_numba(param_vector: np.ndarray, gain_vector: np.ndarray, ref_steps:
     """One closed-loop run, fixed-step RK4, compiled scalar loop.
 
     Args:
-        param_vector: (21,) parameters in ``jaxsim.PARAM_FIELDS`` order (SI).
+        param_vector: (21,) parameters in ``_common.NUMBA_PARAM_FIELDS`` order (SI).
         gain_vector: (10,) [kp (3) V/rad, ki (3) V/(rad s), kd (3) V s/rad, N rad/s].
         ref_steps: (n_steps,) reference [rad] held over each step.
         dt: step [s].

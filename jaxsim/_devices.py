@@ -24,7 +24,6 @@ multiples of ``LANES`` lanes (see below), padded with copies of the last lane.
 
 from __future__ import annotations
 
-import glob
 import os
 from typing import Sequence
 

@@ -94,8 +94,9 @@ def test_script_smoke(name, out_dir):
         assert all(r["steps"] == 300 for r in payload["fixed"])
     if name == "bench_work_precision":
         assert (out_dir / "work_precision.png").stat().st_size > 1000
-    if name == "bench_parallel":  # sharded / chunked runs give the plain run's RMSEs
-        assert all(r["max_abs_rmse_difference_to_plain"] < 1e-12 for r in payload["rows"])
+    if name == "bench_parallel":  # every device / lane-block layout gives the default path's bits
+        compared = [r for r in payload["rows"] if "same_bits_as_default" in r]
+        assert len(compared) >= 4 and all(r["same_bits_as_default"] for r in compared)
     if name == "bench_mode_select":  # every variant ran (each asserts bit-identical results)
         assert {r["variant"] for r in payload["rows"]} == {"where", "select_n", "select"}
     times = [r.get("run_s") for r in payload.get("rows", []) if r.get("run_s") is not None]
