@@ -31,16 +31,20 @@ from ._plant import CONTACT_LAWS as CONTACT_LAWS
 from ._plant import energy as energy
 from ._plant import mesh_torque as mesh_torque
 from ._plant import plant_rhs as plant_rhs
+from ._control import ANTI_WINDUP as ANTI_WINDUP
 from ._control import CONTROLLERS as CONTROLLERS
 from ._control import controller_output as controller_output
 from ._control import pid_commands as pid_commands
 
-# Signals: references r(t)
+# Signals: references r(t) [rad] and disturbances d(t) [N m]; the sensor model
+from ._sensor import Sensor as Sensor
 from ._signals import PiecewiseConstant as PiecewiseConstant
+from ._signals import RandomSines as RandomSines
 from ._signals import Samples as Samples
 from ._signals import Sine as Sine
 from ._signals import SquareWave as SquareWave
 from ._signals import paper_reference as paper_reference
+from ._signals import random_disturbance as random_disturbance
 from ._signals import samples as samples
 from ._signals import sine as sine
 from ._signals import square_wave as square_wave
@@ -98,6 +102,8 @@ from . import tuning as tuning
 from ._tuning import TuneResult as TuneResult
 from ._tuning import tune as tune
 from ._tuning import tune_gradient_free as tune_gradient_free
+from ._tuning import tune_lbfgs as tune_lbfgs
+from ._tuning import tune_levenberg_marquardt as tune_levenberg_marquardt
 from . import sweep as sweep
 from ._risk import risk_summary as risk_summary
 from ._sweep_run import run_sweep as run_sweep

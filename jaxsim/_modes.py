@@ -26,11 +26,12 @@ def mesh_deflections(theta1, omega1, theta_p, omega_p, params):
         ``(r3, r3dot, r4)``: r3 = n theta1 - theta_p [rad], its rate [rad/s], and
         r4 = r3 + B / r2 [rad] (paper, Section 2).
     """
-    n = params.r1 / params.r2
+    # Products with the reciprocal of r2, not quotients: see the note in _plant.plant_rhs.
+    inv_r2 = 1.0 / params.r2
+    n = params.r1 * inv_r2
     r3 = n * theta1 - theta_p
     r3dot = n * omega1 - omega_p
-    # The gap as a product with the reciprocal: see the note in _plant.plant_rhs.
-    return r3, r3dot, r3 + params.B * (1.0 / params.r2)
+    return r3, r3dot, r3 + params.B * inv_r2
 
 
 def select_mode(p, if_positive, if_gap, if_negative):

@@ -42,19 +42,27 @@ _PARAM_TABLE: tuple[tuple[str, str, str, float, str], ...] = (
     ("K2a", "anti-drive torque constant", "N m/A", 0.01, "inferred from Table 1"),
     ("V_max_d", "drive voltage limit (inf: none)", "V", 24.0, "assumption"),
     ("V_max_a", "anti-drive voltage limit (inf: none)", "V", 24.0, "assumption"),
+    ("b1", "viscous friction of the pendulum shaft", "N m s/rad", 0.0, "assumption (none in the preset)"),
+    ("bp", "viscous friction of the drive rotor", "N m s/rad", 0.0, "assumption (none in the preset)"),
+    ("Tc1", "Coulomb friction torque of the pendulum shaft", "N m", 0.0, "assumption (none in the preset)"),
+    ("Tcp", "Coulomb friction torque of the drive rotor", "N m", 0.0, "assumption (none in the preset)"),
+    ("omega_c", "speed scale of the smoothed Coulomb friction Tc tanh(omega / omega_c)", "rad/s", 0.01,
+     "assumption"),
 )
 
 PARAM_FIELDS: tuple[str, ...] = tuple(row[0] for row in _PARAM_TABLE)
-GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k in range(3)) + ("N",)
-"""The gains in table form (``Gains.to_flat``): per-mode gains (mode 0 positive contact,
-1 gap, 2 negative contact) and the derivative filter N."""
+GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k in range(3)) + (
+    "N", "Tt", "B_hat", "preload", "k_bi")
+"""The controller's parameters in table form (``Gains.to_flat``): per-mode gains (mode 0
+positive contact, 1 gap, 2 negative contact), the derivative filter N and the
+compensation parameters Tt, B_hat, preload, k_bi."""
 PARAM_UNITS: dict[str, str] = {row[0]: row[2] for row in _PARAM_TABLE}
 PARAM_DOCS: dict[str, str] = {row[0]: f"{row[1]} [{row[2]}] ({row[4]})" for row in _PARAM_TABLE}
 
 # Fields that must be > 0, and fields that must be >= 0. Voltage limits may be inf.
-_POSITIVE = ("m", "l", "J_p", "r1", "r2", "L_d", "L_a", "V_max_d", "V_max_a")
+_POSITIVE = ("m", "l", "J_p", "r1", "r2", "L_d", "L_a", "V_max_d", "V_max_a", "omega_c")
 # R = 0 (an ideal armature) is allowed: it is the lossless limit of the passivity check.
-_NONNEGATIVE = ("g", "J_B", "J_s", "K", "C", "B", "R_d", "R_a", "K1d", "K2d", "K1a", "K2a")
+_NONNEGATIVE = ("g", "J_B", "J_s", "K", "C", "B", "R_d", "R_a", "K1d", "K2d", "K1a", "K2a", "b1", "bp", "Tc1", "Tcp")
 
 
 def _default_float() -> Any:
@@ -84,6 +92,10 @@ class Params:
         R_a, L_a: anti-drive armature resistance [ohm] and inductance [H] (Table 3).
         K1a: anti-drive back-EMF constant [V s/rad]; K2a: its torque constant [N m/A].
         V_max_d, V_max_a: voltage limits of drive and anti-drive [V]; ``inf`` for none.
+        b1, bp: viscous friction of the pendulum shaft and of the drive rotor [N m s/rad].
+        Tc1, Tcp: Coulomb friction torques of the pendulum shaft and of the drive rotor
+            [N m], smoothed as ``Tc tanh(omega / omega_c)``.
+        omega_c: speed scale of that smoothing [rad/s]. All friction is 0 in the preset.
 
     Every field is an array leaf (scalar for one plant; any leading batch shape for many).
     """
@@ -109,6 +121,11 @@ class Params:
     K2a: jax.Array
     V_max_d: jax.Array
     V_max_a: jax.Array
+    b1: jax.Array
+    bp: jax.Array
+    Tc1: jax.Array
+    Tcp: jax.Array
+    omega_c: jax.Array
 
     @classmethod
     def default(cls, dtype: Any = None, **overrides: Any) -> "Params":
@@ -199,10 +216,16 @@ def _show(a: np.ndarray) -> str:
     return f"array of shape {a.shape} with min {np.nanmin(a):g}"
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=["kp", "ki", "kd", "N"], meta_fields=[])
+CONTROLLER_FIELDS = ("N", "Tt", "B_hat", "preload", "k_bi")
+"""The controller's parameters besides the per-mode gains (one value per run)."""
+
+
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["kp", "ki", "kd"] + list(CONTROLLER_FIELDS),
+                   meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Gains:
-    """PID gains of the three mode controllers (Algorithm 2), indexed by contact mode p.
+    """The controller's parameters: PID gains of the three mode controllers (Algorithm 2),
+    indexed by contact mode p, and what the compensation schemes need.
 
     Attributes:
         kp: (..., 3) proportional gains [V/rad]; index 0 positive contact (drive),
@@ -211,6 +234,21 @@ class Gains:
         kd: (..., 3) derivative gains [V s/rad].
         N: (...) derivative-filter coefficient [rad/s], shared by all modes:
             D(s) = kd s / (1 + s/N).
+        Tt: (...) tracking time constant of the back-calculation anti-windup [s]
+            (``anti_windup="back_calculation"``): the integral is driven back at
+            (V_sat - V_cmd) / Tt; default 0.63 s = sqrt(Ti Td) of the default drive gains,
+            Astrom and Hagglund's rule of thumb.
+        B_hat: (...) the backlash the controller assumes [m]: its mode detection (the
+            switched PID) and gap estimate (the backlash inverse) use it with the measured
+            angles. NaN (the default): the plant's own B.
+        preload: (...) bias torque of the ``"preload"`` scheme [N m]: the anti-drive pushes
+            the pendulum in +theta1 with this torque, so the drive works against it and the
+            mesh stays on its positive flank; default 0.04 N m (80 % of the preset
+            anti-drive's stall torque K2a V_max_a / R_a).
+        k_bi: (...) gap-closing gain of the ``"backlash_inverse"`` scheme [V/rad of motor
+            angle]: inside the estimated gap the drive adds k_bi times the distance to the
+            flank its command points at; default 240 V/rad (24 V for the preset's 0.1 rad
+            gap).
 
     The drive-only baseline uses index 0 in every mode.
     """
@@ -219,18 +257,30 @@ class Gains:
     ki: jax.Array
     kd: jax.Array
     N: jax.Array = 100.0
+    Tt: jax.Array = 0.63
+    B_hat: jax.Array = float("nan")
+    preload: jax.Array = 0.04
+    k_bi: jax.Array = 240.0
 
     @classmethod
     def default(cls, dtype: Any = None) -> "Gains":
         """Gains that stabilise ``Params.default()``; see ``DEFAULT_GAINS_SOURCE``."""
         dtype = _default_float() if dtype is None else dtype
-        return cls(*(jnp.asarray(v, dtype=dtype) for v in _DEFAULT_GAINS), N=jnp.asarray(100.0, dtype=dtype))
+        return cls(*(jnp.asarray(v, dtype=dtype) for v in _DEFAULT_GAINS),
+                   **{k: jnp.asarray(v, dtype=dtype) for k, v in _CONTROLLER_DEFAULTS.items()})
 
     @classmethod
-    def from_arrays(cls, kp: Any, ki: Any, kd: Any, N: Any = 100.0, dtype: Any = None) -> "Gains":
-        """Build from array-likes, converting to ``dtype`` (default as ``Params.default``)."""
+    def from_arrays(cls, kp: Any, ki: Any, kd: Any, N: Any = 100.0, dtype: Any = None, **controller: Any) -> "Gains":
+        """Build from array-likes, converting to ``dtype`` (default as ``Params.default``).
+
+        ``controller`` may give any of Tt, B_hat, preload, k_bi (defaults otherwise)."""
         dtype = _default_float() if dtype is None else dtype
-        return cls(*(jnp.asarray(v, dtype=dtype) for v in (kp, ki, kd, N)))
+        extra = set(controller) - set(CONTROLLER_FIELDS[1:])
+        if extra:
+            raise ValueError(f"Gains.from_arrays: unknown field(s) {sorted(extra)}; fields: {CONTROLLER_FIELDS}")
+        values = {**_CONTROLLER_DEFAULTS, "N": N, **controller}
+        return cls(*(jnp.asarray(v, dtype=dtype) for v in (kp, ki, kd)),
+                   **{k: jnp.asarray(values[k], dtype=dtype) for k in CONTROLLER_FIELDS})
 
     def to_flat(self) -> dict[str, Any]:
         """The gains as a flat dict keyed by ``GAIN_FIELDS`` (``kp0`` ... ``kd2``, ``N``).
@@ -239,7 +289,7 @@ class Gains:
         the (possibly batched, possibly traced) array leaves.
         """
         out = {f"{name}{k}": getattr(self, name)[..., k] for name in ("kp", "ki", "kd") for k in range(3)}
-        out["N"] = self.N
+        out.update({k: getattr(self, k) for k in CONTROLLER_FIELDS})
         return out
 
     @classmethod
@@ -262,7 +312,7 @@ class Gains:
             cols = [jnp.asarray(base[f"{name}{k}"], dtype) for k in range(3)]
             shape = jnp.broadcast_shapes(*(c.shape for c in cols))
             arrays[name] = jnp.stack([jnp.broadcast_to(c, shape) for c in cols], axis=-1)
-        return cls(**arrays, N=jnp.asarray(base["N"], dtype))
+        return cls(**arrays, **{k: jnp.asarray(base[k], dtype) for k in CONTROLLER_FIELDS})
 
     def validate(self) -> "Gains":
         """Raise ``ValueError`` if a gain array is not (..., 3), is NaN, or N <= 0."""
@@ -276,10 +326,21 @@ class Gains:
                 )
             if not isinstance(v, jax.core.Tracer) and np.isnan(np.asarray(v, dtype=float)).any():
                 raise ValueError(f"Gains.{k} contains NaN")
-        if not isinstance(self.N, jax.core.Tracer):
-            a = np.asarray(self.N, dtype=float)
-            if np.isnan(a).any() or (a <= 0).any() or np.isinf(a).any():
-                raise ValueError(f"Gains.N (derivative filter, rad/s) must be finite and > 0, got {_show(a)}")
+        rules = {"N": ("derivative filter", "rad/s", "> 0"), "Tt": ("tracking time constant", "s", "> 0"),
+                 "B_hat": ("assumed backlash", "m", ">= 0 or NaN (the plant's B)"),
+                 "preload": ("preload torque", "N m", "finite"), "k_bi": ("gap-closing gain", "V/rad", ">= 0")}
+        for k, (what, unit, rule) in rules.items():
+            v = getattr(self, k)
+            if isinstance(v, jax.core.Tracer):
+                continue
+            a = np.asarray(v, dtype=float)
+            nan_ok = k == "B_hat"
+            bad = (np.isinf(a) | (np.isnan(a) & (not nan_ok))).any()
+            if rule.startswith(">"):
+                with np.errstate(invalid="ignore"):
+                    bad |= bool(((a <= 0) if rule.startswith("> 0") else (a < 0)).any())
+            if bad:
+                raise ValueError(f"Gains.{k} ({what}, {unit}) must be {rule}, got {_show(a)}")
         return self
 
 
@@ -293,6 +354,8 @@ _DEFAULT_GAINS = (
     (20.5591261, 8666.48307, 20.5591261),  # ki [V/(rad s)]
     (8.13611754, 967.284021, 8.13611754),  # kd [V s/rad]
 )
+_CONTROLLER_DEFAULTS = {"N": 100.0, "Tt": 0.63, "B_hat": float("nan"), "preload": 0.04, "k_bi": 240.0}
+
 DEFAULT_GAINS_DESIGN = {
     "form": "PID2Z",
     "crossovers": (8.36, 23.4867, 8.36),  # rad/s, modes 0, 1, 2

@@ -51,7 +51,13 @@ def mesh_torque(r3, r3dot, r4, p, params, contact_law: str = "linear", weights=N
     return select_mode(p, tau_pos, jnp.zeros_like(tau_pos), tau_neg)
 
 
-def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connected: bool = True, weights=None):
+def friction_torque(omega, viscous, coulomb, omega_c):
+    """Friction torque opposing a speed [N m]: viscous b omega plus Coulomb Tc tanh(omega / omega_c)."""
+    return viscous * omega + coulomb * jnp.tanh(omega * (1.0 / omega_c))
+
+
+def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connected: bool = True, weights=None,
+              friction: bool = False, disturbance=None):
     """Plant derivative for a given contact mode (docs/model.md, "Plant").
 
     Args:
@@ -60,9 +66,12 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
         p: (*batch) contact mode of ``x``.
         params: ``Params`` with leaves broadcastable to ``batch``.
         contact_law: see ``mesh_torque``.
-        anti_drive_connected: False for the drive-only baseline, whose anti-drive is
-            open-circuit (d i_a = 0).
+        anti_drive_connected: False for the controllers whose anti-drive is open-circuit
+            (d i_a = 0).
         weights: optional smoothed mode indicators (see ``mesh_torque``).
+        friction: include the friction torques of ``Params`` (static; False: the preset's
+            zero friction, skipped).
+        disturbance: load torque on the pendulum shaft [N m] (*batch or scalar), or None.
 
     Returns:
         (6, *batch) time derivative of ``x``.
@@ -71,7 +80,7 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
     v_d, v_a = u
     r3, r3dot, r4 = mesh_deflections(theta1, omega1, theta_p, omega_p, params)
     tau2 = mesh_torque(r3, r3dot, r4, p, params, contact_law, weights)
-    n = params.r1 / params.r2
+    n = params.r1 * (1.0 / params.r2)
     # Erratum 3: one rigid shaft, one inertia. Erratum 2: gravity in every mode.
     # Divisions by parameters are written as products with the reciprocal: XLA rewrites
     # x / c into x * (1 / c) when c is a broadcast scalar but not when c is per lane, so
@@ -79,8 +88,15 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
     # batch is sharded over devices); the explicit reciprocal rounds the same everywhere.
     inertia = params.m * params.l**2 + params.J_B + params.J_s
     gravity = params.m * params.g * params.l * jnp.sin(theta1)
-    d_omega1 = (gravity - tau2 + params.K2a * i_a) * (1.0 / inertia)  # erratum 1: -tau2
-    d_omega_p = (params.K2d * i_d + tau2 * (1.0 / n)) * (1.0 / params.J_p)  # erratum 1: +tau2/n
+    torque1 = gravity - tau2 + params.K2a * i_a  # erratum 1: -tau2
+    torque_p = params.K2d * i_d + tau2 * (1.0 / n)  # erratum 1: +tau2/n
+    if disturbance is not None:
+        torque1 = torque1 + disturbance
+    if friction:
+        torque1 = torque1 - friction_torque(omega1, params.b1, params.Tc1, params.omega_c)
+        torque_p = torque_p - friction_torque(omega_p, params.bp, params.Tcp, params.omega_c)
+    d_omega1 = torque1 * (1.0 / inertia)
+    d_omega_p = torque_p * (1.0 / params.J_p)
     # Erratum 4: back-EMF is proportional to speed.
     d_i_d = (v_d - params.R_d * i_d - params.K1d * omega_p) * (1.0 / params.L_d)
     if anti_drive_connected:
@@ -104,7 +120,7 @@ def energy(params, x):
     theta1, omega1, theta_p, omega_p, i_d, i_a = x
     r3, _, r4 = mesh_deflections(theta1, omega1, theta_p, omega_p, params)
     p = mode_from_deflection(r3, r4)
-    n = params.r1 / params.r2
+    n = params.r1 * (1.0 / params.r2)
     kbar = params.K * params.r1 * params.r2
     inertia = params.m * params.l**2 + params.J_B + params.J_s
     deflection = select_mode(p, r3, jnp.zeros_like(r3), r4)
@@ -118,4 +134,4 @@ def energy(params, x):
     )
 
 
-__all__ = ["CONTACT_LAWS", "mesh_torque", "plant_rhs", "energy"]
+__all__ = ["CONTACT_LAWS", "friction_torque", "mesh_torque", "plant_rhs", "energy"]

@@ -1,7 +1,12 @@
-"""Reference trajectories r(t) [rad] for the pendulum angle.
+"""Signals: reference trajectories r(t) [rad] for the pendulum angle, and load-torque
+disturbances d(t) [N m] on the pendulum shaft (``simulate(..., disturbance=...)``).
 
-Each reference is a frozen pytree whose numeric fields are array leaves, so references can
-be batched and differentiated like parameters. Every reference offers:
+The same signal classes serve both; the unit is the role's (rad for a reference, N m for
+a disturbance; the constructors' messages speak of rad). Each signal is a frozen pytree
+whose numeric fields are array leaves, so signals can be batched and differentiated like
+parameters: a disturbance's leaves may carry leading batch axes in front of the field's
+own axes (``FIELD_RANKS``), e.g. ``step(level=jnp.linspace(0, 0.2, 64), t_step=5.0)`` is
+64 step disturbances. Every signal offers:
 
 * ``__call__(t)``: the value at time ``t`` [s] in JAX (traceable);
 * ``piecewise_constant`` (class constant): whether the signal is a staircase. The fixed-step
@@ -114,6 +119,15 @@ class PiecewiseConstant:
 PiecewiseConstant = _register(PiecewiseConstant, ["times", "values"])
 
 
+def _two_levels(t_jump, before, after, dtype) -> PiecewiseConstant:
+    """``before`` on 0 <= t < ``t_jump``, then ``after``; array arguments give a batch of
+    staircases (times and values (..., 2), broadcast together)."""
+    t_jump, before, after = (jnp.asarray(v, dtype=dtype) for v in (t_jump, before, after))
+    t_jump, before, after = jnp.broadcast_arrays(t_jump, before, after)
+    return PiecewiseConstant(times=jnp.stack([jnp.zeros_like(t_jump), t_jump], axis=-1),
+                             values=jnp.stack([before, after], axis=-1))
+
+
 def paper_reference(level: float = 1.0, t_reverse: float = 10.0, dtype: Any = None) -> PiecewiseConstant:
     """The default reference: ``level`` rad for 0 <= t < ``t_reverse`` s, then 0 rad.
 
@@ -125,13 +139,14 @@ def paper_reference(level: float = 1.0, t_reverse: float = 10.0, dtype: Any = No
     """
     _check("paper_reference", "level", "rad", level)
     _check("paper_reference", "t_reverse", "s", t_reverse, positive=True)
-    return PiecewiseConstant(
-        times=jnp.asarray([0.0, t_reverse], dtype=dtype), values=jnp.asarray([level, 0.0], dtype=dtype)
-    )
+    return _two_levels(t_reverse, level, 0.0, dtype)
 
 
 def step(level: float = 1.0, t_step: float = 0.0, initial: float = 0.0, dtype: Any = None) -> PiecewiseConstant:
     """A step from ``initial`` to ``level`` [rad] at ``t_step`` [s].
+
+    ``t_step = 0`` gives a constant ``level`` from the start. Array arguments give a
+    batch of steps (for disturbances; a reference is one signal for the whole batch).
 
     Raises:
         ValueError: non-finite levels [rad], or ``t_step`` [s] not finite and >= 0.
@@ -139,9 +154,7 @@ def step(level: float = 1.0, t_step: float = 0.0, initial: float = 0.0, dtype: A
     _check("step", "level", "rad", level)
     _check("step", "initial", "rad", initial)
     _check("step", "t_step", "s", t_step, nonnegative=True)
-    return PiecewiseConstant(
-        times=jnp.asarray([0.0, t_step], dtype=dtype), values=jnp.asarray([initial, level], dtype=dtype)
-    )
+    return _two_levels(t_step, initial, level, dtype)
 
 
 def steps(times, values, dtype: Any = None) -> PiecewiseConstant:
@@ -295,3 +308,113 @@ def sine(amplitude: float = 0.5, frequency: float = 0.1, offset: float = 0.0, ph
     _check("sine", "offset", "rad", offset)
     _check("sine", "phase", "rad", phase)
     return Sine(*(jnp.asarray(v, dtype=dtype) for v in (amplitude, frequency, offset, phase)))
+
+
+class RandomSines:
+    """A band-limited random signal: ``offset + sum_i a_i sin(2 pi f_i t + phi_i)``.
+
+    Built by ``random_disturbance`` from a seed: frequencies uniform on (0, bandwidth],
+    phases uniform on [0, 2 pi), equal amplitudes ``std sqrt(2 / n)``, so that the
+    signal's mean square over time about ``offset`` is ``std**2``.
+
+    Attributes:
+        amplitudes: (n,) [N m]; frequencies: (n,) [Hz]; phases: (n,) [rad]; offset: [N m].
+    """
+
+    amplitudes: jax.Array
+    frequencies: jax.Array
+    phases: jax.Array
+    offset: jax.Array
+    piecewise_constant = False
+
+    def __call__(self, t):
+        t = jnp.asarray(t)[..., None]
+        return self.offset + jnp.sum(self.amplitudes * jnp.sin(2 * jnp.pi * self.frequencies * t + self.phases),
+                                     axis=-1)
+
+    def numpy_value(self, t: float) -> float:
+        a, f, ph = (np.asarray(v, dtype=float) for v in (self.amplitudes, self.frequencies, self.phases))
+        return float(np.asarray(self.offset, dtype=float) + np.sum(a * np.sin(2 * np.pi * f * t + ph)))
+
+    def jump_times(self, t_final: float) -> np.ndarray:
+        return np.zeros(0)
+
+
+RandomSines = _register(RandomSines, ["amplitudes", "frequencies", "phases", "offset"])
+
+
+def random_disturbance(std: float, bandwidth: float, seed: Any = 0, *, n_components: int = 32, offset: float = 0.0,
+                       dtype: Any = None) -> RandomSines:
+    """A seeded band-limited random load torque: ``n_components`` sines up to ``bandwidth``.
+
+    Args:
+        std: root-mean-square of the fluctuation [N m], >= 0 (per run if an array).
+        bandwidth: highest frequency [Hz], > 0.
+        seed: int, or an int array (*batch): one independent signal per seed, so a sweep
+            that gives every sample its own seed is reproducible and resumable sample by
+            sample.
+        n_components: number of sines (>= 1); 32 makes the amplitude close to Gaussian.
+        offset: mean torque [N m].
+        dtype: float dtype of the leaves (default float64 when x64 is on).
+
+    Returns:
+        ``RandomSines`` with leaves (*batch, n_components) (offset (*batch)).
+
+    Raises:
+        ValueError: on a negative or non-finite ``std``, a ``bandwidth`` not finite and > 0,
+            ``n_components`` < 1, or a seed that is not a non-negative integer.
+    """
+    fn = "random_disturbance"
+    _check(fn, "std", "N m", std, nonnegative=True)
+    _check(fn, "bandwidth", "Hz", bandwidth, positive=True)
+    _check(fn, "offset", "N m", offset)
+    if not (isinstance(n_components, (int, np.integer)) and n_components >= 1):
+        raise ValueError(f"{fn}: n_components must be an int >= 1, got {n_components!r}")
+    seeds = np.asarray(seed)
+    if seeds.dtype.kind not in "iu" or (seeds < 0).any() or (seeds >= 2**32).any():
+        raise ValueError(f"{fn}: seed must be a non-negative integer (< 2**32) or an array of them, got {seed!r}")
+    dtype = jnp.result_type(float) if dtype is None else dtype
+
+    def draw(s):
+        kf, kp = jax.random.split(jax.random.key(s))
+        f = jax.random.uniform(kf, (n_components,), dtype, minval=0.0, maxval=1.0)
+        return 1.0 - f, 2 * jnp.pi * jax.random.uniform(kp, (n_components,), dtype)  # f in (0, 1]
+
+    flat = jnp.asarray(seeds.reshape(-1), jnp.uint32)
+    unit_f, phases = jax.vmap(draw)(flat)
+    shape = seeds.shape + (n_components,)
+    std, bandwidth, offset = (jnp.asarray(v, dtype) for v in (std, bandwidth, offset))
+    lead = jnp.broadcast_shapes(seeds.shape, std.shape, bandwidth.shape, offset.shape)
+    freqs = unit_f.reshape(shape) * bandwidth[..., None]
+    amps = jnp.broadcast_to((std * np.sqrt(2.0 / n_components))[..., None], lead + (n_components,))
+    return RandomSines(amplitudes=amps, frequencies=jnp.broadcast_to(freqs, lead + (n_components,)),
+                       phases=jnp.broadcast_to(phases.reshape(shape), lead + (n_components,)),
+                       offset=jnp.broadcast_to(offset, lead))
+
+
+# The rank of each field's own axes: leading axes beyond these are batch axes.
+FIELD_RANKS = {
+    PiecewiseConstant: {"times": 1, "values": 1},
+    SquareWave: {"amplitude": 0, "period": 0, "offset": 0},
+    Sine: {"amplitude": 0, "frequency": 0, "offset": 0, "phase": 0},
+    Samples: {"values": 1, "dt": 0},
+    RandomSines: {"amplitudes": 1, "frequencies": 1, "phases": 1, "offset": 0},
+}
+
+
+def is_signal(x) -> bool:
+    """Whether ``x`` is one of jaxsim's signal types."""
+    return type(x) in FIELD_RANKS
+
+
+def signal_ranks(signal):
+    """A pytree like ``signal`` holding each leaf's own rank (``FIELD_RANKS``)."""
+    ranks = FIELD_RANKS[type(signal)]
+    return dataclasses.replace(signal, **ranks)
+
+
+def signal_batch_shape(signal) -> tuple[int, ...]:
+    """The batch shape of a (disturbance) signal: its leaves' leading axes, broadcast."""
+    ranks = FIELD_RANKS[type(signal)]
+    shapes = [np.shape(getattr(signal, k))[: np.ndim(getattr(signal, k)) - r] for k, r in ranks.items()]
+    return tuple(np.broadcast_shapes(*shapes))

@@ -23,12 +23,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _devices
-from ._control import CONTROLLERS, controller_output
+from ._control import ANTI_DRIVE_CONTROLLERS, ANTI_WINDUP, CONTROLLERS, controller_output
 from ._integrate import INTEGRATORS
 from ._modes import mesh_deflections, mode_from_deflection, mode_weights
 from ._params import Gains, Params
 from ._plant import CONTACT_LAWS, plant_rhs
-from ._signals import Samples, paper_reference
+from ._sensor import Sensor, measure, step_noise
+from ._signals import Samples, is_signal, paper_reference, signal_batch_shape, signal_ranks
 
 DEFAULT_DT = 1e-3  # s; see docs/numerics.md for the accuracy this gives
 DEFAULT_T_FINAL = 20.0  # s
@@ -71,18 +72,52 @@ class Trajectory:
         return self.x[..., 0]
 
 
-def _leaf_batch_shape(params: Params, gains: Gains, x0) -> tuple[int, ...]:
+# The rank of each Gains leaf's own axes (kp, ki, kd: one per mode).
+_GAIN_RANKS = Gains(kp=1, ki=1, kd=1, N=0, Tt=0, B_hat=0, preload=0, k_bi=0)
+
+
+def _leaf_batch_shape(params: Params, gains: Gains, x0, disturbance=None, sensor=None) -> tuple[int, ...]:
     shapes = [np.shape(v) for v in jax.tree_util.tree_leaves(params)]
-    shapes += [np.shape(gains.kp)[:-1], np.shape(gains.ki)[:-1], np.shape(gains.kd)[:-1], np.shape(gains.N)]
+    shapes += [np.shape(v)[: np.ndim(v) - r] for v, r in zip(jax.tree_util.tree_leaves(gains),
+                                                            jax.tree_util.tree_leaves(_GAIN_RANKS))]
     shapes.append(np.shape(x0)[:-1])
+    if disturbance is not None:
+        shapes.append(signal_batch_shape(disturbance))
+    if sensor is not None:
+        shapes.append(sensor.batch_shape())
     try:
         return tuple(np.broadcast_shapes(*shapes))
     except ValueError as err:
-        raise ValueError(f"batch shapes of params, gains and x0 do not broadcast: {err}") from None
+        raise ValueError(f"batch shapes of params, gains, x0, disturbance and sensor do not broadcast: {err}") from None
+
+
+def _any_set(*values, ignore_nan=False) -> bool:
+    """Whether any of the (possibly batched) values is nonzero (NaN-free when asked), or traced."""
+    for v in values:
+        if isinstance(v, jax.core.Tracer):
+            return True
+        a = np.asarray(v, dtype=float)
+        if ignore_nan:
+            if (~np.isnan(a)).any():
+                return True
+        elif (a != 0).any():
+            return True
+    return False
+
+
+def _check_samples(name, signal, n_steps, dt):
+    if isinstance(signal, Samples):
+        if np.shape(signal.values)[-1] != n_steps:
+            raise ValueError(
+                f"{name} samples: need one value per integration step ({n_steps}), got {np.shape(signal.values)[-1]}"
+            )
+        if not isinstance(signal.dt, jax.core.Tracer) and np.any(np.abs(np.asarray(signal.dt, float) - dt) > 1e-12 * dt):
+            raise ValueError(f"{name} samples were given on dt = {signal.dt} s, simulate uses dt = {dt} s")
 
 
 def _validate(params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
-              controller_period, x0, divergence_threshold, mode_temperature=None):
+              controller_period, x0, divergence_threshold, mode_temperature=None, anti_windup="clamp",
+              disturbance=None, sensor=None):
     if not isinstance(params, Params):
         raise ValueError(f"params must be a jaxsim.Params, got {type(params).__name__}")
     if not isinstance(gains, Gains):
@@ -115,15 +150,23 @@ def _validate(params, gains, reference, t_final, dt, controller, contact_law, me
         sample_every = round(ts / dt)
         if sample_every < 1 or abs(sample_every * dt - ts) > 1e-9 * ts:
             raise ValueError(f"controller_period = {ts} s must be a whole number (>= 1) of steps dt = {dt} s")
-    if isinstance(reference, Samples):
-        if np.shape(reference.values)[-1] != n_steps:
-            raise ValueError(
-                f"reference samples: need one value per integration step ({n_steps}), got {np.shape(reference.values)[-1]}"
-            )
-        if not isinstance(reference.dt, jax.core.Tracer) and abs(float(reference.dt) - dt) > 1e-12 * dt:
-            raise ValueError(f"reference samples were given on dt = {float(reference.dt)} s, simulate uses dt = {dt} s")
-    if not callable(reference) or not hasattr(reference, "piecewise_constant"):
+    if not is_signal(reference):
         raise ValueError("reference must be a jaxsim reference (paper_reference, step, steps, square_wave, sine, samples)")
+    _check_samples("reference", reference, n_steps, dt)
+    if disturbance is not None:
+        if not is_signal(disturbance):
+            raise ValueError("disturbance must be a jaxsim signal [N m] (step, steps, square_wave, sine, samples, "
+                             f"random_disturbance) or None, got {type(disturbance).__name__}")
+        _check_samples("disturbance", disturbance, n_steps, dt)
+        for leaf in jax.tree_util.tree_leaves(disturbance):
+            if not isinstance(leaf, jax.core.Tracer) and not np.isfinite(np.asarray(leaf, float)).all():
+                raise ValueError("disturbance contains NaN or inf")
+    if sensor is not None:
+        if not isinstance(sensor, Sensor):
+            raise ValueError(f"sensor must be a jaxsim.Sensor or None, got {type(sensor).__name__}")
+        sensor.validate()
+    if anti_windup not in ANTI_WINDUP:
+        raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {anti_windup!r}")
     if mode_temperature is not None and not (isinstance(mode_temperature, jax.core.Tracer) or float(mode_temperature) > 0):
         raise ValueError(f"mode_temperature must be > 0 [rad] or None, got {mode_temperature!r}")
     if not (divergence_threshold > 0):
@@ -137,8 +180,9 @@ def _validate(params, gains, reference, t_final, dt, controller, contact_law, me
             a = np.asarray(x0, dtype=float)
             if not np.isfinite(a).all():
                 raise ValueError("x0 contains NaN or inf")
-            if controller == "drive_only" and np.any(a[..., 5] != 0):
-                raise ValueError("x0: the drive-only anti-drive is open-circuit, so i_a (x0[..., 5]) must be 0")
+            if controller not in ANTI_DRIVE_CONTROLLERS and np.any(a[..., 5] != 0):
+                raise ValueError(f"x0: the {controller} controller leaves the anti-drive open-circuit, so i_a "
+                                 "(x0[..., 5]) must be 0")
     return dt, n_steps, sample_every
 
 
@@ -161,6 +205,9 @@ def simulate(
     mode_temperature: Optional[float] = None,
     devices: Optional[Any] = None,
     lane_block: Optional[int] = None,
+    disturbance: Any = None,
+    sensor: Optional[Sensor] = None,
+    anti_windup: str = "clamp",
 ) -> Trajectory:
     """Simulate the closed loop: hybrid plant + switched (or drive-only) PID.
 
@@ -171,7 +218,9 @@ def simulate(
             from t = 10 s).
         t_final: horizon [s]; a whole number of steps.
         dt: fixed integration step [s] (default 1e-3 s).
-        controller: ``"switched"`` (drive / anti-drive, Algorithm 2) or ``"drive_only"``.
+        controller: ``"switched"`` (drive / anti-drive, Algorithm 2), ``"drive_only"``,
+            ``"preload"`` (the anti-drive holds ``gains.preload`` against the drive) or
+            ``"backlash_inverse"`` (the drive jumps the estimated gap); see ``jaxsim._control``.
         x0: (*batch, 6) initial plant state (default zeros: upright, at rest, r3 = 0).
         controller_state0: (*batch, 2) initial error integral q [rad s] and filter state
             xf [rad] (default zeros).
@@ -197,6 +246,19 @@ def simulate(
             set stays in cache (default: 1024 for float64, 2048 for float32 on a CPU;
             unblocked on an accelerator); 0 for no blocks. A multiple of 16. Sharding and
             blocking leave every run's numbers bit-identical.
+        disturbance: load torque on the pendulum shaft [N m], any jaxsim signal (``step``,
+            ``steps``, ``square_wave``, ``sine``, ``samples``, ``random_disturbance``),
+            whose leaves may carry batch axes; default none. Positive torque pushes
+            theta1 up (the sense of gravity's torque for theta1 > 0).
+        sensor: ``jaxsim.Sensor`` (noise and encoder quantisation of the angles the
+            controller sees; leaves batchable); default: the controller sees the state.
+        anti_windup: ``"clamp"`` (default: the integral stops while the drive saturates
+            outward) or ``"back_calculation"`` (the integral is driven back by the
+            saturation excess over ``gains.Tt``; continuous, so gradients through the
+            limit are right); see ``jaxsim._control.integrator_rate``.
+
+    Friction is included when any of the ``Params`` friction fields is nonzero (or
+    traced); with all of them 0 (the preset) the loop skips it.
 
     Returns:
         ``Trajectory`` with T = n_steps / save_every + 1 samples.
@@ -211,7 +273,8 @@ def simulate(
                     controller_state0=controller_state0, method=method, save_every=save_every,
                     contact_law=contact_law, controller_period=controller_period, checkpoint=checkpoint,
                     divergence_threshold=divergence_threshold, mode_temperature=mode_temperature,
-                    devices=devices, lane_block=lane_block)
+                    devices=devices, lane_block=lane_block, disturbance=disturbance, sensor=sensor,
+                    anti_windup=anti_windup)
     return run(setup, TrajectoryObserver(buffered=not checkpoint))
 
 
@@ -220,7 +283,8 @@ class Setup:
     """Validated, canonical inputs of one closed-loop computation (``prepare``'s result).
 
     Attributes:
-        arrays: ``(params, gains, reference, z0, dt, threshold, temperature)``, one dtype.
+        arrays: ``(params, gains, reference, z0, dt, threshold, temperature, disturbance,
+            sensor)``, one dtype (the sensor's seed uint32; absent options None).
         static: hashable options that fix the compiled program (step counts, names).
         batch_shape: the broadcast batch shape of the leaves.
         t_final: horizon [s] (a Python float).
@@ -243,13 +307,20 @@ class Setup:
 def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAULT_DT, controller="switched",
             x0=None, controller_state0=None, method="rk4", save_every=1, contact_law="linear",
             controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None,
-            devices=None, lane_block=None) -> Setup:
+            devices=None, lane_block=None, disturbance=None, sensor=None, anti_windup="clamp") -> Setup:
     """Validate ``simulate``'s arguments (before any tracing) and canonicalise them."""
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
         params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
-        controller_period, x0, divergence_threshold, mode_temperature,
+        controller_period, x0, divergence_threshold, mode_temperature, anti_windup, disturbance, sensor,
     )
+    # Static switches, decided on the concrete values: features that are off everywhere
+    # cost nothing in the compiled loop (and leave the preset's numbers bit for bit).
+    friction = _any_set(params.b1, params.bp, params.Tc1, params.Tcp)
+    noisy, quantised = sensor.flags() if sensor is not None else (False, False)
+    # The controller estimates its mode itself when it measures through a sensor or
+    # assumes its own backlash; otherwise its mode is the plant's, computed once.
+    estimates = sensor is not None or _any_set(gains.B_hat, ignore_nan=True)
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(params))
     # One dtype, strongly typed: Python floats or weakly typed leaves would otherwise change
     # the trace signature and recompile.
@@ -267,9 +338,13 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
     c0 = jnp.asarray(controller_state0, dtype)
     lead = np.broadcast_shapes(x0.shape[:-1], c0.shape[:-1])
     z0 = jnp.concatenate([jnp.broadcast_to(x0, lead + (6,)), jnp.broadcast_to(c0, lead + (2,))], axis=-1)
-    batch_shape = _leaf_batch_shape(params, gains, z0)
+    if disturbance is not None:
+        disturbance = jax.tree_util.tree_map(canon, disturbance)
+    if sensor is not None:
+        sensor = sensor.canonical(dtype)
+    batch_shape = _leaf_batch_shape(params, gains, z0, disturbance, sensor)
     arrays = (params, gains, reference, z0, jnp.asarray(dt, dtype=dtype), jnp.asarray(divergence_threshold, dtype=dtype),
-              None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype))
+              None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype), disturbance, sensor)
     devices = _devices.local_devices(devices)
     if lane_block is None:
         lane_block = _devices.default_lane_block(devices, np.dtype(dtype).itemsize)
@@ -278,7 +353,9 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
                          f"got {lane_block!r}")
     static = (("n_steps", n_steps), ("save_every", int(save_every)), ("controller", controller),
               ("contact_law", contact_law), ("method", method), ("sample_every", sample_every),
-              ("checkpoint", bool(checkpoint)), ("devices", devices), ("lane_block", int(lane_block or 0) or None))
+              ("checkpoint", bool(checkpoint)), ("devices", devices), ("lane_block", int(lane_block or 0) or None),
+              ("anti_windup", anti_windup), ("friction", friction), ("estimates", estimates), ("noisy", noisy),
+              ("quantised", quantised))
     return Setup(arrays, static, tuple(batch_shape), float(t_final), float(dt), np.dtype(dtype))
 
 
@@ -399,10 +476,12 @@ class TrajectoryObserver:
 @functools.partial(
     jax.jit,
     static_argnames=("n_steps", "save_every", "controller", "contact_law", "method", "sample_every",
-                     "checkpoint", "batch_shape", "observer", "devices", "lane_block"),
+                     "checkpoint", "batch_shape", "observer", "devices", "lane_block", "anti_windup", "friction",
+                     "estimates", "noisy", "quantised"),
 )
-def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_steps, save_every, controller,
-             contact_law, method, sample_every, checkpoint, batch_shape, observer, devices, lane_block):
+def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturbance, sensor, *, n_steps, save_every,
+             controller, contact_law, method, sample_every, checkpoint, batch_shape, observer, devices, lane_block,
+             anti_windup, friction, estimates, noisy, quantised):
     size = math.prod(batch_shape)
     n_saved = n_steps // save_every
     t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
@@ -410,7 +489,8 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
     # The reference acting from each saved sample on (see _loop's ref_from).
     ref = jax.vmap(lambda tk: reference(tk + 0.5 * dt) if piecewise else reference(tk))(t)
     static = dict(n_steps=n_steps, save_every=save_every, controller=controller, contact_law=contact_law,
-                  method=method, sample_every=sample_every, checkpoint=checkpoint, observer=observer)
+                  method=method, sample_every=sample_every, checkpoint=checkpoint, observer=observer,
+                  anti_windup=anti_windup, friction=friction, estimates=estimates, noisy=noisy, quantised=quantised)
     loop = functools.partial(_loop, reference=reference, dt=dt, threshold=threshold, temperature=temperature,
                              **static)
 
@@ -422,19 +502,20 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
         a = jnp.broadcast_to(a, batch_shape + a.shape[a.ndim - trailing:]).reshape((size,) + a.shape[a.ndim - trailing:])
         return jnp.moveaxis(a, 0, -1)
 
-    p_in = jax.tree_util.tree_map(to_minor, params)
-    g_in = Gains(kp=to_minor(gains.kp, 1), ki=to_minor(gains.ki, 1), kd=to_minor(gains.kd, 1), N=to_minor(gains.N))
-    z0 = to_minor(z0, 1)
+    # Each input with the rank of its leaves' own axes: what lies in front is batch.
+    ranks = (jax.tree_util.tree_map(lambda _: 0, params), _GAIN_RANKS, 1,
+             None if disturbance is None else signal_ranks(disturbance),
+             None if sensor is None else jax.tree_util.tree_map(lambda _: 0, sensor))
+    inputs = (params, gains, z0, disturbance, sensor)
+    p_in, g_in, z0, d_in, s_in = jax.tree_util.tree_map(to_minor, inputs, ranks)
     if not batch_shape:
-        return observer.assemble(loop(p_in, g_in, z0), t, ref, batch_shape)
+        return observer.assemble(loop(p_in, g_in, z0, d_in, s_in), t, ref, batch_shape)
     z0 = jnp.broadcast_to(z0 if z0.ndim == 2 else z0[:, None], (8, size))
     shards, blocks, per_block = _devices.layout(size, len(devices), lane_block)
     padded = shards * blocks * per_block
     # Which leaves carry the lanes (last axis), and which are shared by every lane.
-    lanes = (p_in, g_in, z0)
-    batched = jax.tree_util.tree_map(lambda a, ndim0: a.ndim > ndim0, lanes,
-                                     (jax.tree_util.tree_map(lambda _: 0, p_in),
-                                      Gains(kp=1, ki=1, kd=1, N=0), 1))
+    lanes = (p_in, g_in, z0, d_in, s_in)
+    batched = jax.tree_util.tree_map(lambda a, ndim0: a.ndim > ndim0, lanes, ranks)
     leaves, treedef = jax.tree_util.tree_flatten(lanes)
     flags = jax.tree_util.tree_leaves(batched)
     # Pad with copies of the last lane: the padding repeats a real run and is dropped.
@@ -470,12 +551,23 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, *, n_step
     return observer.assemble(out, t, ref, batch_shape)
 
 
-def _loop(p_in, g_in, z0, *, reference, dt, threshold, temperature, n_steps, save_every, controller, contact_law,
-          method, sample_every, checkpoint, observer):
+def _signal_at(signal, t):
+    """A signal's value at t for its lanes: leaves with lanes on their last axis (one more
+    than their own rank) are read lane by lane, shared leaves once."""
+    ranks = signal_ranks(signal)
+    axes = jax.tree_util.tree_map(lambda a, r: -1 if a.ndim > r else None, signal, ranks)
+    if all(a is None for a in jax.tree_util.tree_leaves(axes, is_leaf=lambda x: x is None)):
+        return signal(t)
+    return jax.vmap(lambda sig: sig(t), in_axes=(axes,), out_axes=-1)(signal)
+
+
+def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, n_steps, save_every, controller,
+          contact_law, method, sample_every, checkpoint, observer, anti_windup, friction, estimates, noisy, quantised):
     """The closed loop for one block of lanes (z0 (8, lanes) or (8,)): the observer's lane outputs."""
     step = INTEGRATORS[method]
-    anti_drive = controller == "switched"
+    anti_drive = controller in ANTI_DRIVE_CONTROLLERS
     piecewise = bool(reference.piecewise_constant)
+    d_piecewise = d_in is not None and bool(d_in.piecewise_constant)
 
     def ref_from(t_k):
         # The reference value acting from t_k on. Piecewise-constant references are held
@@ -483,21 +575,43 @@ def _loop(p_in, g_in, z0, *, reference, dt, threshold, temperature, n_steps, sav
         # exactly at a step (docs/model.md, "References"); smooth ones are read at t_k.
         return reference(t_k + 0.5 * dt) if piecewise else reference(t_k)
 
-    def control(z, r):
-        return controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature)
+    def disturbance_at(t, d_step):
+        # The same rule for a disturbance: a staircase held at its step-midpoint value.
+        if d_in is None:
+            return None
+        return d_step if d_piecewise else _signal_at(d_in, t)
 
-    def closed_loop(t, z, r_step):
+    def noise_at(k):
+        # The sensor's standard normal draws of step(s) k, (2, [B,] lanes); None if noiseless.
+        return step_noise(s_in.seed, k, z0.dtype) if noisy else None
+
+    def control(z, r, noise=None):
+        measured = None
+        if s_in is not None:
+            measured = measure(z[0], z[2], s_in, noise, noisy=noisy, quantised=quantised)
+        return controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
+                                 anti_windup=anti_windup, measured=measured, estimates=estimates)
+
+    def plant_mode(z):
+        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
+        return mode_from_deflection(r3, r4), None if temperature is None else mode_weights(r3, r4, temperature)
+
+    def plant(z, u, p, w, d):
+        return plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w,
+                         friction=friction, disturbance=d)
+
+    def closed_loop(t, z, r_step, d_step, noise):
         """(dz/dt, (mode, applied voltages)) of the continuous closed loop at (t, z)."""
-        p, u, dq, dxf, w = control(z, r_step if piecewise else reference(t))
-        dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w)
+        p, u, dq, dxf, w = control(z, r_step if piecewise else reference(t), noise)
+        if estimates:  # the plant's own mode: the controller's is its estimate
+            p, w = plant_mode(z)
+        dx = plant(z, u, p, w, disturbance_at(t, d_step))
         return jnp.concatenate([dx, dq[None], dxf[None]]), (p, u)
 
-    def plant_only(t, z, u):
+    def plant_only(t, z, u, d_step):
         """(dz/dt, mode) with the voltages u held (sampled controller)."""
-        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
-        p = mode_from_deflection(r3, r4)
-        w = None if temperature is None else mode_weights(r3, r4, temperature)
-        dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w)
+        p, w = plant_mode(z)
+        dx = plant(z, u, p, w, disturbance_at(t, d_step))
         return jnp.concatenate([dx, jnp.zeros_like(z[6:])]), p
 
     def one_step(carry, k):
@@ -507,15 +621,17 @@ def _loop(p_in, g_in, z0, *, reference, dt, threshold, temperature, n_steps, sav
         # vectorises the rows that read the error (benchmarks/results/proposed_core.diff).
         z, u_held, bad, r_step = carry
         t_k = k * dt
+        d_step = _signal_at(d_in, t_k + 0.5 * dt) if d_piecewise else None
+        noise = noise_at(k)
         if sample_every is None:
-            z_new = step(lambda t, y: closed_loop(t, y, r_step)[0], t_k, z, dt)
+            z_new = step(lambda t, y: closed_loop(t, y, r_step, d_step, noise)[0], t_k, z, dt)
         else:
             is_sample = k % sample_every == 0
-            _, u_new, dq, dxf, _ = control(z, r_step)
+            _, u_new, dq, dxf, _ = control(z, r_step, noise)
             u_held = jnp.where(is_sample, u_new, u_held)
             ts = sample_every * dt
             ctrl = jnp.where(is_sample, z[6:] + ts * jnp.stack([dq, dxf]), z[6:])
-            z_new = step(lambda t, y: plant_only(t, y, u_held)[0], t_k, z, dt)
+            z_new = step(lambda t, y: plant_only(t, y, u_held, d_step)[0], t_k, z, dt)
             z_new = jnp.concatenate([z_new[:6], ctrl])
         bad_new = bad | jnp.any(~(jnp.abs(z_new) < threshold), axis=0)
         z_new = jnp.where(bad_new, z, z_new)
@@ -535,7 +651,10 @@ def _loop(p_in, g_in, z0, *, reference, dt, threshold, temperature, n_steps, sav
         zt = jnp.moveaxis(z, 1, 0)  # (8, B, *size): elementwise functions broadcast over B
         r_b = r.reshape(r.shape + lanes)
         k = j * save_every
-        p, u, _, _, _ = control(zt, r_b)
+        noise = None if not noisy else noise_at(k)
+        p, u, _, _, _ = control(zt, r_b, noise)
+        if estimates:
+            p, _ = plant_mode(zt)
         if sample_every is not None:
             is_sample = (k % sample_every == 0).reshape(k.shape + lanes)
             u = jnp.where(is_sample, u, jnp.moveaxis(u_held, 1, 0))

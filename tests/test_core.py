@@ -133,7 +133,7 @@ def test_vmap_over_backlash_and_gains_equals_loop():
     def run(b, g):
         return simulate(dataclasses.replace(P, B=b), g, t_final=2.0, save_every=10).x
 
-    vm = jax.vmap(run, in_axes=(0, Gains(kp=0, ki=0, kd=0, N=None)))(bs, gains)
+    vm = jax.vmap(run, in_axes=(0, Gains(kp=0, ki=0, kd=0, N=None, Tt=None, B_hat=None, preload=None, k_bi=None)))(bs, gains)
     native = simulate(dataclasses.replace(P, B=bs), gains, t_final=2.0, save_every=10).x
     for i in range(3):
         g_i = jax.tree_util.tree_map(lambda a: a[i] if jnp.ndim(a) else a, gains)
