@@ -31,7 +31,9 @@ import numpy as np
 
 from ._progress import Progress
 from ._summary import metric_names as _metric_names
-from ._sweep_spec import Sweep, chunk_plan, make_reference, sample_table, segment_starts, swept_fields
+from ._sensor import SENSOR_FIELDS, Sensor
+from ._sweep_spec import (Sweep, base_values, chunk_plan, make_disturbance, make_reference, row_seeds, sample_table,
+                          segment_starts, sensor_active, swept_fields)
 from ._sweep_store import SweepResult, finish, merge_shards, metadata, open_out_dir, read_chunk, write_chunk
 
 LANES = 16
@@ -104,16 +106,17 @@ class _Static:
     settling_threshold: float
     starts: tuple[float, ...]
     trajectories_every: int | None
+    anti_windup: str = "clamp"
 
 
 def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _Static:
     return _Static(controller, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
                    None if spec.controller_period is None else float(spec.controller_period),
                    float(spec.divergence_threshold), int(spec.metrics_every), float(spec.settling_threshold),
-                   segment_starts(spec), trajectories_every)
+                   segment_starts(spec), trajectories_every, spec.anti_windup)
 
 
-def _chunk_metrics(cols, base_p, base_g, reference, st: _Static, devices: tuple):
+def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, st: _Static, devices: tuple):
     """Simulate one chunk of samples and reduce each run to its metrics (streamed).
 
     Args:
@@ -121,6 +124,9 @@ def _chunk_metrics(cols, base_p, base_g, reference, st: _Static, devices: tuple)
         base_p: ``Params`` with scalar leaves (the values of the fields not swept).
         base_g: ``Gains`` with (3,) gains and scalar N.
         reference: jaxsim reference.
+        disturbance: the rows' disturbance signal (leaves batched over the rows where it
+            varies per row) or None.
+        sensor: the rows' ``Sensor`` ((b,) leaves) or None.
         st: static options.
 
     Returns:
@@ -140,7 +146,8 @@ def _chunk_metrics(cols, base_p, base_g, reference, st: _Static, devices: tuple)
         t_final=st.t_final, dt=st.dt, controller=st.controller, method=st.method, contact_law=st.contact_law,
         controller_period=st.controller_period, divergence_threshold=st.divergence_threshold,
         # x0 carries the batch axis, so the runs are batched even if only gains vary.
-        x0=jnp.zeros((b, 6), dtype), devices=devices,
+        x0=jnp.zeros((b, 6), dtype), devices=devices, disturbance=disturbance, sensor=sensor,
+        anti_windup=st.anti_windup,
     )
     out = evaluate(params, gains, reference, segment_starts=st.starts, settling_threshold=st.settling_threshold,
                    save_every=st.metrics_every, **options)
@@ -216,8 +223,19 @@ def compute_chunk(spec: Sweep, table: Mapping[str, np.ndarray], start: int, stop
         cols = {"_pad": jnp.zeros((padded,), dtype)}
     base_p, base_g = _base_pytrees(spec, dtype)
     reference = make_reference(spec.reference, dtype=dtype)
+    # Per-row scenario: the disturbance signal and the sensor, seeded by grid point and
+    # draw (built here, outside jit, from concrete values).
+    point, draw = table["point"][rows], table["draw"][rows]
+    scale = table["disturbance_scale"][rows] if "disturbance_scale" in fields else None
+    disturbance = make_disturbance(spec, point, draw, scale, dtype=dtype)
+    sensor = None
+    if sensor_active(spec):
+        base = base_values(spec)
+        sensor = Sensor(**{f: jnp.asarray(table[f][rows] if f in fields else np.full(padded, base[f]), dtype)
+                           for f in SENSOR_FIELDS[:-1]},
+                        seed=jnp.asarray(row_seeds(spec, "sensor", point, draw)))
     fn = _compiled(_static(spec, controller, trajectories_every), devices)
-    out = fn(cols, base_p, base_g, reference)
+    out = fn(cols, base_p, base_g, reference, disturbance, sensor)
     out = jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
     result = {k: table[k][start:stop] for k in table}
     result.update((k, out[k]) for k in metric_names(spec) + [k for k in out if k.startswith("traj_")] if k in out)

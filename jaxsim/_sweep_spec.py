@@ -48,10 +48,17 @@ from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
 
+from ._control import ANTI_WINDUP, CONTROLLERS
 from ._params import _NONNEGATIVE, _POSITIVE, GAIN_FIELDS, PARAM_FIELDS, PARAM_UNITS, Gains, Params
 
 
-FIELDS: tuple[str, ...] = PARAM_FIELDS + GAIN_FIELDS
+SCENARIO_FIELDS: tuple[str, ...] = ("disturbance_scale", "noise_theta1", "noise_theta_p", "counts_theta1",
+                                     "counts_theta_p")
+"""Per-run scenario fields: a factor on the ``[disturbance]`` signal (its levels,
+amplitudes or std and offset), and the ``jaxsim.Sensor`` noise [rad] and encoder
+resolutions [counts/rev] (0: none)."""
+
+FIELDS: tuple[str, ...] = PARAM_FIELDS + GAIN_FIELDS + SCENARIO_FIELDS
 """Every field a sweep may vary."""
 
 # Aliases that expand to several atomic fields set from one value.
@@ -64,12 +71,16 @@ PHYSICAL_FIELDS: tuple[str, ...] = (
 g (a constant), J_B (0 in the preset, so a relative spread leaves it 0) and the voltage
 limits (a design choice, not a physical uncertainty)."""
 
-CONTROLLERS = ("switched", "drive_only")
 REFERENCE_KINDS = ("paper", "step", "steps", "square_wave", "sine")
+DISTURBANCE_KINDS = ("step", "steps", "square_wave", "sine", "random")
 _METHODS = ("rk4", "heun", "euler")
 _CONTACT_LAWS = ("linear", "no_pull")
 _DTYPES = ("float64", "float32")
-_GAIN_UNITS = {"kp": "V/rad", "ki": "V/(rad s)", "kd": "V s/rad", "N": "rad/s"}
+_GAIN_UNITS = {"kp": "V/rad", "ki": "V/(rad s)", "kd": "V s/rad", "N": "rad/s", "Tt": "s", "B_hat": "m",
+               "preload": "N m", "k_bi": "V/rad"}
+_SCALAR_GAINS = ("N", "Tt", "B_hat", "preload", "k_bi")
+_SCENARIO_UNITS = {"disturbance_scale": "1", "noise_theta1": "rad", "noise_theta_p": "rad",
+                   "counts_theta1": "counts/rev", "counts_theta_p": "counts/rev"}
 
 FORMAT = "jaxsim-sweep/2"
 """Format of sweep directories and chunk files (2: chunks carry a fingerprint and a
@@ -391,8 +402,21 @@ class Sweep:
         base: overrides of ``Params.default()`` for the fields not swept [SI].
         base_gains: overrides of ``Gains.default()``: ``kp``/``ki``/``kd`` (3,) lists and
             ``N``.
-        controllers: schemes to run every sample under (outermost axis).
+        controllers: schemes to run every sample under (outermost axis): any of
+            ``jaxsim.CONTROLLERS``.
         reference: ``{"kind": one of REFERENCE_KINDS, **arguments}`` (default the paper's).
+        disturbance: ``{"kind": one of DISTURBANCE_KINDS, **arguments}``: a load torque
+            [N m] on the pendulum shaft (the arguments of ``jaxsim.step``, ``steps``,
+            ``square_wave``, ``sine`` in N m, or ``random``: those of
+            ``jaxsim.random_disturbance`` but the seed), or None. A random disturbance
+            gets one seed per grid point and draw, derived from ``seed``: every
+            controller sees the same disturbance (common random numbers), and a row's
+            signal depends on nothing but its point and draw.
+        sensor: base values of the sensor fields (``SCENARIO_FIELDS`` noise_* [rad],
+            counts_* [counts/rev]); a sweep with a sensor field given or swept measures
+            through ``jaxsim.Sensor``, seeded per grid point and draw like the
+            disturbance.
+        anti_windup: ``"clamp"`` or ``"back_calculation"`` (see ``simulate``).
         t_final, dt: horizon and fixed step [s].
         method, contact_law, controller_period, divergence_threshold: passed to
             ``simulate``.
@@ -409,6 +433,9 @@ class Sweep:
     base_gains: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     controllers: tuple[str, ...] = ("switched",)
     reference: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {"kind": "paper"})
+    disturbance: Mapping[str, Any] | None = None
+    sensor: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    anti_windup: str = "clamp"
     t_final: float = 20.0
     dt: float = 1e-3
     method: str = "rk4"
@@ -472,6 +499,10 @@ class Sweep:
         out["controllers"] = list(self.controllers)
         out["reference"] = {k: (np.asarray(v, dtype=float).tolist() if k != "kind" else v)
                             for k, v in dict(self.reference).items()}
+        if self.disturbance is not None:
+            out["disturbance"] = {k: (v if k in ("kind", "n_components") else np.asarray(v, dtype=float).tolist())
+                                  for k, v in dict(self.disturbance).items()}
+        out["sensor"] = {k: float(v) for k, v in dict(self.sensor).items()}
         out["divergence_threshold"] = _json_float(self.divergence_threshold)
         out["dimensions"] = dims
         return out
@@ -541,7 +572,16 @@ def base_values(spec: Sweep) -> dict[str, float]:
     if not isinstance(spec.base, Mapping):
         raise ValueError(f"[base] must be a table of Params overrides, got {_describe(spec.base)}")
     if not isinstance(spec.base_gains, Mapping):
-        raise ValueError(f"[gains] must be a table (kp, ki, kd, N), got {_describe(spec.base_gains)}")
+        raise ValueError(f"[gains] must be a table (kp, ki, kd, N, Tt, B_hat, preload, k_bi), got "
+                         f"{_describe(spec.base_gains)}")
+    if not isinstance(spec.sensor, Mapping):
+        raise ValueError(f"[sensor] must be a table of sensor fields, got {_describe(spec.sensor)}")
+    for k, v in spec.sensor.items():
+        if k not in SCENARIO_FIELDS[1:]:
+            raise ValueError(f"[sensor]: unknown sensor field {k!r}{_suggest(k, SCENARIO_FIELDS[1:])}; "
+                             f"fields: {', '.join(SCENARIO_FIELDS[1:])}")
+        if not _is_number(v):
+            raise ValueError(f"[sensor] {k} must be a number [{_SCENARIO_UNITS[k]}], got {_describe(v)}")
     for k, v in spec.base.items():
         if k not in PARAM_FIELDS:
             raise ValueError(f"[base]: unknown Params field {k!r}{_suggest(k, PARAM_FIELDS)}; "
@@ -551,10 +591,10 @@ def base_values(spec: Sweep) -> dict[str, float]:
     for k, v in spec.base_gains.items():
         if k not in _GAIN_UNITS:
             raise ValueError(f"[gains]: unknown gain field {k!r}{_suggest(k, tuple(_GAIN_UNITS))}; "
-                             "use kp, ki, kd (3 values each: modes 0, 1, 2) and N")
-        if k == "N" and not _is_number(v):
-            raise ValueError(f"[gains] N must be a number [rad/s], got {_describe(v)}")
-        if k != "N" and (isinstance(v, (str, bytes)) or not _numbers_only(v) or np.shape(v) != (3,)):
+                             f"use kp, ki, kd (3 values each: modes 0, 1, 2) and {', '.join(_SCALAR_GAINS)}")
+        if k in _SCALAR_GAINS and not _is_number(v):
+            raise ValueError(f"[gains] {k} must be a number [{_GAIN_UNITS[k]}], got {_describe(v)}")
+        if k not in _SCALAR_GAINS and (isinstance(v, (str, bytes)) or not _numbers_only(v) or np.shape(v) != (3,)):
             raise ValueError(f"[gains] {k} must be 3 numbers [{_GAIN_UNITS[k]}] (modes 0, 1, 2), got {_describe(v)}")
     with _host64():
         p = Params.default(dtype=np.float64).to_dict()
@@ -565,27 +605,40 @@ def base_values(spec: Sweep) -> dict[str, float]:
         arr = np.asarray(spec.base_gains.get(name, np.asarray(getattr(g, name))), dtype=float)
         for k in range(3):
             out[f"{name}{k}"] = float(arr[k])
-    out["N"] = float(spec.base_gains.get("N", np.asarray(g.N)))
+    for k in _SCALAR_GAINS:
+        out[k] = float(spec.base_gains.get(k, np.asarray(getattr(g, k))))
+    out["disturbance_scale"] = 1.0
+    out.update((k, float(spec.sensor.get(k, 0.0))) for k in SCENARIO_FIELDS[1:])
     return out
 
 
 def _field_rule(field: str) -> str | None:
-    if field in _POSITIVE or field == "N":
+    if field in _POSITIVE or field in ("N", "Tt"):
         return "> 0"
-    if field in _NONNEGATIVE:
+    if field in _NONNEGATIVE or field in ("B_hat", "k_bi") or field in SCENARIO_FIELDS[1:]:
         return ">= 0"
     return None
 
 
 def _unit(field: str) -> str:
-    return PARAM_UNITS.get(field) or _GAIN_UNITS["N" if field == "N" else field[:2]]
+    if field in PARAM_UNITS:
+        return PARAM_UNITS[field]
+    if field in _SCENARIO_UNITS:
+        return _SCENARIO_UNITS[field]
+    return _GAIN_UNITS[field if field in _SCALAR_GAINS else field[:2]]
 
 
 def _bad_values(field: str, a: np.ndarray) -> np.ndarray:
-    """Mask of the values of ``field`` its rule forbids (NaN always; inf except voltage limits)."""
+    """Mask of the values of ``field`` its rule forbids (NaN always but for B_hat, where it
+    means the plant's B; inf except voltage limits; fractional encoder counts)."""
     a = np.asarray(a, dtype=float)
     rule = _field_rule(field)
+    if field == "B_hat":
+        a = np.where(np.isnan(a), 0.0, a)
     bad = np.isnan(a)
+    if field.startswith("counts_"):
+        with np.errstate(invalid="ignore"):
+            bad |= a != np.round(a)
     if rule == "> 0":
         bad |= ~(a > 0)
     elif rule == ">= 0":
@@ -603,6 +656,8 @@ def _value_problem(field: str, v: float) -> str:
     rule = _field_rule(field)
     if rule == "> 0" and not v > 0 or rule == ">= 0" and not v >= 0:
         return f"must be {rule} [{unit}], got {v!r}"
+    if field.startswith("counts_") and math.isfinite(v):
+        return f"must be a whole number [{unit}], got {v!r}"
     return f"must be finite [{unit}], got {v!r}"
 
 
@@ -616,8 +671,12 @@ def _check_base(base: Mapping[str, float]) -> None:
             v = base[f"{name}{k}"]
             if _bad_values(f"{name}{k}", v):
                 raise ValueError(f"[gains] {name} (mode {k}) {_value_problem(f'{name}{k}', v)}")
-    if _bad_values("N", base["N"]):
-        raise ValueError(f"[gains] N {_value_problem('N', base['N'])}")
+    for k in _SCALAR_GAINS:
+        if _bad_values(k, base[k]):
+            raise ValueError(f"[gains] {k} {_value_problem(k, base[k])}")
+    for k in SCENARIO_FIELDS[1:]:
+        if _bad_values(k, base[k]):
+            raise ValueError(f"[sensor] {k} {_value_problem(k, base[k])}")
 
 
 def _check_support(field: str, lo: float, hi: float, what: str, lo_open: bool = False) -> None:
@@ -766,6 +825,14 @@ def validate(spec: Sweep, _labels: Sequence[str] | None = None) -> None:
                              f"(>= 1) of steps dt = {spec.dt} s")
     resolved_reference(spec.reference)
     make_reference(spec.reference, dtype=np.float64)  # value errors (negative times, ...) surface here
+    if spec.anti_windup not in ANTI_WINDUP:
+        raise ValueError(f"[simulation] anti_windup must be one of {ANTI_WINDUP}, got {_describe(spec.anti_windup)}")
+    if spec.disturbance is not None:
+        resolved_disturbance(spec.disturbance)
+        make_disturbance(spec, np.zeros(1, np.int64), np.zeros(1, np.int64), dtype=np.float64)
+    elif "disturbance_scale" in seen:
+        raise ValueError(f"{seen['disturbance_scale']}: disturbance_scale scales the [disturbance] signal, "
+                         "but the sweep has none")
 
 
 def _host64():
@@ -823,6 +890,88 @@ def resolved_reference(ref: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _disturbance_maker(kind: str):
+    from . import _signals as R
+
+    return {"step": R.step, "steps": R.steps, "square_wave": R.square_wave, "sine": R.sine,
+            "random": R.random_disturbance}[kind]
+
+
+# The arguments of each disturbance kind that scale with ``disturbance_scale``.
+_SCALED = {"step": ("level", "initial"), "steps": ("values",), "square_wave": ("amplitude", "offset"),
+           "sine": ("amplitude", "offset"), "random": ("std", "offset")}
+
+
+def resolved_disturbance(dist: Mapping[str, Any]) -> dict[str, Any]:
+    """The disturbance with every argument, defaults filled in (JSON types); see
+    :func:`resolved_reference`. A random disturbance's seed is not an argument: it is
+    derived per row from the sweep's seed."""
+    if not isinstance(dist, Mapping):
+        raise ValueError(f"[disturbance] must be a table with a kind, got {_describe(dist)}")
+    kind = dist.get("kind")
+    if kind not in DISTURBANCE_KINDS:
+        raise ValueError(f"[disturbance] kind must be one of {DISTURBANCE_KINDS}, got {_describe(kind)}")
+    params = {k: p for k, p in inspect.signature(_disturbance_maker(kind)).parameters.items()
+              if k not in ("dtype", "seed")}
+    out: dict[str, Any] = {"kind": kind}
+    for k, v in dist.items():
+        if k == "kind":
+            continue
+        if k not in params:
+            raise ValueError(f"[disturbance] unknown key {k!r} for kind {kind!r}{_suggest(k, tuple(params))}; "
+                             f"its arguments: {', '.join(params)}")
+        if k == "n_components":
+            if not (_is_int(v) and v >= 1):
+                raise ValueError(f"[disturbance] n_components must be an integer >= 1, got {_describe(v)}")
+        elif isinstance(v, (str, bytes)) or not _numbers_only(v):
+            raise ValueError(f"[disturbance] {k} must be a number or a list of numbers, got {_describe(v)}")
+    for k, p in params.items():
+        if k in dist:
+            out[k] = int(dist[k]) if k == "n_components" else np.asarray(dist[k], dtype=float).tolist()
+        elif p.default is inspect.Parameter.empty:
+            raise ValueError(f"[disturbance] kind {kind!r} needs {k}")
+        else:
+            out[k] = p.default if k == "n_components" else np.asarray(p.default, dtype=float).tolist()
+    return out
+
+
+def row_seeds(spec: Sweep, stream: str, point: np.ndarray, draw: np.ndarray) -> np.ndarray:
+    """uint32 seeds of the rows at grid ``point`` and ``draw``: one per (point, draw), the
+    same for every controller, derived from the sweep's seed and the stream's name."""
+    base = int(_stream(spec.seed, stream).integers(2**32))
+    index = np.asarray(point, np.int64) * spec.n_draws + np.asarray(draw, np.int64)
+    return ((base + index) % 2**32).astype(np.uint32)
+
+
+def make_disturbance(spec: Sweep, point: np.ndarray, draw: np.ndarray, scale: Any = None, dtype: Any = None):
+    """The disturbance signal of rows (``point``, ``draw``), batched over them when it
+    varies per row (random seeds, ``disturbance_scale``), or None without one."""
+    if spec.disturbance is None:
+        return None
+    if dtype is np.float64:
+        with _host64():
+            return make_disturbance(spec, point, draw, scale, dtype="float64")
+    resolved = resolved_disturbance(spec.disturbance)
+    kind = resolved.pop("kind")
+    if scale is not None:
+        scale = np.asarray(scale, dtype=float)
+        for k in _SCALED[kind]:
+            v = np.asarray(resolved[k], dtype=float)
+            resolved[k] = v * (scale[:, None] if v.ndim else scale)
+    if kind == "random":
+        resolved["seed"] = row_seeds(spec, "disturbance", point, draw)
+    try:
+        return _disturbance_maker(kind)(**resolved, dtype=dtype)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"[disturbance] kind {kind!r}: {err}") from None
+
+
+def sensor_active(spec: Sweep) -> bool:
+    """Whether the sweep measures through a ``jaxsim.Sensor`` (a sensor field given or swept)."""
+    swept = {f for d in spec.dimensions for f in _expand(_fields_tuple(d.fields))}
+    return bool(spec.sensor) or any(f in swept for f in SCENARIO_FIELDS[1:])
+
+
 def make_reference(ref: Mapping[str, Any], dtype: Any = None):
     """The jaxsim reference object for a ``{"kind": ..., **arguments}`` mapping.
 
@@ -864,8 +1013,11 @@ def fingerprint_inputs(spec: Sweep, trajectories_every: int | None = None) -> di
         out[f"dimension {i}"] = d
     out.update((f"base {k}", _json_float(v)) for k, v in base_values(spec).items())
     out.update((f"reference {k}", v) for k, v in resolved_reference(spec.reference).items())
+    if spec.disturbance is not None:
+        out.update((f"disturbance {k}", v) for k, v in resolved_disturbance(spec.disturbance).items())
+    out["sensor"] = sensor_active(spec)
     for k in ("t_final", "dt", "method", "contact_law", "controller_period", "divergence_threshold",
-              "metrics_every", "settling_threshold"):
+              "metrics_every", "settling_threshold", "anti_windup"):
         v = getattr(spec, k)
         out[f"simulation {k}"] = _json_float(v) if _is_number(v) and not _is_int(v) else v
     out["dtype"] = spec.dtype
@@ -963,10 +1115,10 @@ def swept_fields(spec: Sweep) -> tuple[str, ...]:
 # TOML
 # --------------------------------------------------------------------------------------
 
-_TOP_KEYS = ("name", "controllers", "n", "seed", "dtype", "simulation", "reference", "base", "gains", "grid",
-             "random", "values")
+_TOP_KEYS = ("name", "controllers", "n", "seed", "dtype", "simulation", "reference", "disturbance", "sensor",
+             "base", "gains", "grid", "random", "values")
 _SIM_KEYS = ("t_final", "dt", "method", "contact_law", "controller_period", "divergence_threshold",
-             "metrics_every", "settling_threshold")
+             "metrics_every", "settling_threshold", "anti_windup")
 _MISSING = object()
 
 
@@ -1066,7 +1218,7 @@ def _from_toml(doc: Mapping[str, Any]) -> tuple[Sweep, list[str]]:
     for k in ("t_final", "dt", "controller_period", "divergence_threshold", "settling_threshold"):
         if k in sim.data:
             options[k] = sim.number(k)
-    for k in ("method", "contact_law"):
+    for k in ("method", "contact_law", "anti_windup"):
         if k in sim.data:
             options[k] = sim.string(k)
     if "metrics_every" in sim.data:
@@ -1128,6 +1280,20 @@ def _from_toml(doc: Mapping[str, Any]) -> tuple[Sweep, list[str]]:
             reference[k] = float(v)
         else:
             raise ValueError(f"[reference] {k} must be a number or a list of numbers, got {_describe(v)}")
+    disturbance = None
+    if "disturbance" in top.data:
+        dist = _Table(top.get("disturbance"), "[disturbance]")
+        disturbance = {"kind": dist.string("kind")}
+        for k, v in dist.data.items():
+            if k == "kind":
+                continue
+            if k == "n_components":
+                disturbance[k] = dist.integer(k)
+            elif isinstance(v, list):
+                disturbance[k] = dist.numbers(k)
+            else:
+                disturbance[k] = dist.number(k)
+    sensor = _Table(top.get("sensor", {}), "[sensor]").data
     # base_values checks these tables' names and types (with units), for TOML and Python alike.
     base_params = _Table(top.get("base", {}), "[base]").data
     base_gains = _Table(top.get("gains", {}), "[gains]").data
@@ -1139,6 +1305,8 @@ def _from_toml(doc: Mapping[str, Any]) -> tuple[Sweep, list[str]]:
         base_gains=base_gains,
         controllers=tuple(top.strings("controllers", ["switched"])),
         reference=reference,
+        disturbance=disturbance,
+        sensor=sensor,
         dtype=top.string("dtype", "float64"),
         name=top.string("name", "sweep"),
         **options,
