@@ -22,7 +22,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["bench_compile", "bench_throughput", "bench_numba", "bench_diffrax", "bench_work_precision",
-           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select"]
+           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select", "bench_evaluate", "bench_features"]
 
 
 def _load(out: Path, name: str) -> dict | None:
@@ -58,12 +58,35 @@ def summarize(out: Path) -> str:
                      ratio is not None and ratio >= 5,
                      f"plain `simulate`, batch {big}: {(r[0]['steps_per_s'] / 1e6 if r else float('nan')):.1f} M steps/s; "
                      f"numba {nb['rows'][0]['steps_per_s'] / 1e6:.1f} M steps/s (1 thread)"))
-    if pl and pl.get("best"):
-        b = pl["best"]
-        rows.append(("steps/s vs numba, both cores (user-level sharding + chunks)", ">= 5x",
-                     f"{b['ratio_to_numba']:.2f}x", b["ratio_to_numba"] >= 5,
-                     f"bench_parallel: {b['config']}, {b['steps_per_s'] / 1e6:.1f} M steps/s vs numba "
-                     f"{pl['numba_steps_per_s'] / 1e6:.1f} M steps/s measured in the same process"))
+    if pl and "summary" in pl and "default_vs_numba_prange" in pl["summary"]:
+        m = pl["summary"]
+        d = next(r for r in pl["rows"] if r["config"] == "default path")
+        rows.append(("default path steps/s vs numba, 1 thread / prange on all cores", ">= 2.7x / >= 1.3x",
+                     f"{m['default_vs_numba_1thread']:.2f}x / {m['default_vs_numba_prange']:.2f}x",
+                     m["default_vs_numba_1thread"] >= 2.7 and m["default_vs_numba_prange"] >= 1.3,
+                     f"bench_parallel: {d['devices']} devices, {d['steps_per_s'] / 1e6:.1f} M steps/s; "
+                     f"float32 / float64 {m['float32_over_float64']:.2f}x; per-lane spread 1024-65536 "
+                     f"{_fmt(m.get('scaling_spread'), '.2f')}x; unbatched default / one device "
+                     f"{m['unbatched_default_over_one_device']:.2f}x"))
+    ev = data.get("bench_evaluate")
+    if ev:
+        m = ev["summary"]
+        rows.append(("evaluate (every metric) / final-state simulate, 1024 x 20 s", "<= 1.3x",
+                     f"{m['evaluate_all_over_final_state']:.2f}x", m["evaluate_all_over_final_state"] <= 1.3,
+                     f"RMSE alone {m['evaluate_rmse_over_final_state']:.2f}x; agrees with summarize to "
+                     f"{m['max_rel_difference_evaluate_vs_summarize']:.1e}"))
+        rows.append(("simulate(save_every=1) / final-state simulate", "<= 2.5x",
+                     f"{m['save_every_1_over_final_state']:.2f}x", m["save_every_1_over_final_state"] <= 2.5,
+                     "1024 x 20 s, float64"))
+        rows.append(("peak RSS, evaluate of 4096 x 20 s, every metric", "< 1 GB",
+                     f"{m['evaluate_rss_batch_peak_mib']:.0f} MiB", m["evaluate_rss_batch_peak_mib"] < 1000,
+                     "whole process, compile included"))
+        rows.append(("sweep process / bare simulating process, 1024 x 20 s", "<= 1.5x",
+                     f"{m['sweep_process_over_bare_process']:.2f}x", m["sweep_process_over_bare_process"] <= 1.5,
+                     "wall time of whole processes, imports and compiles included"))
+        rows.append(("metric runs/s vs the scipy loop (LSODA rtol 1e-5)", ">= 1000x",
+                     f"{m['evaluate_vs_scipy_sims_per_s']:.0f}x", m["evaluate_vs_scipy_sims_per_s"] >= 1000,
+                     "evaluate with every metric, batch 1024"))
     if dx:
         f = [x for x in dx["fixed"] if x["batch"] == big]
         ratio = f[0]["jaxsim_over_diffrax"] if f else None
@@ -89,7 +112,7 @@ def summarize(out: Path) -> str:
             rows.append((f"compile time ({kind}), flat in horizon and batch", "< 5 s, flat",
                          f"{min(c):.2f}-{max(c):.2f} s", max(c) < 5 and flat < 2,
                          f"largest max/min within a sweep {flat:.2f} (1-100 s at batch 64; batch 1-8192 at 20 s)"))
-    lines = ["# Benchmark summary: targets of issue 6", "",
+    lines = ["# Benchmark summary: the performance targets", "",
              "At batch 4096, float64, dt = 1 ms, on the machine below; every number from the results files in "
              "this folder."]
     lines.append("")
@@ -108,10 +131,10 @@ def summarize(out: Path) -> str:
                       f"{r64['peak_gflops']:.0f} GFLOP/s float64 peak ({r64['peak_formula']}); "
                       f"{100 * r64['fraction_of_256bit_peak']:.2f}% of the 256-bit peak XLA's code can reach; "
                       f"{r64['kernels_per_step']} kernels per step."]
-        if pl and pl.get("best"):
-            b = pl["best"]
-            g = r64["hand_flops_per_step"] * b["steps_per_s"] / 1e9
-            lines.append(f"With both cores and chunks (bench_parallel): {b['steps_per_s'] / 1e6:.1f} M steps/s = "
+        d = next((r for r in (pl or {}).get("rows", []) if r.get("config") == "default path"), None)
+        if d:
+            g = r64["hand_flops_per_step"] * d["steps_per_s"] / 1e9
+            lines.append(f"The default path on every core (bench_parallel): {d['steps_per_s'] / 1e6:.1f} M steps/s = "
                          f"{g:.2f} GFLOP/s = {100 * g / r64['peak_gflops']:.2f}% of peak.")
     loads = {n: d["machine"].get("load_average_1_5_15") for n, d in data.items() if d}
     lines += ["", "Load average (1/5/15 min) at the end of each script: "

@@ -1,0 +1,212 @@
+"""Streaming metrics: ``jaxsim.evaluate`` against the final-state ``simulate`` and the stored trajectory.
+
+Workload: the default scenario (``_common.default_scenario``: preset, gain sweep over the
+batch, paper reference, 20 s at dt = 1 ms, 20 000 RK4 steps), float64, the default
+device setup (one host device per core). Measured in one process, each call compiled
+ahead of time and timed as the minimum over repeats:
+
+* ``simulate(..., save_every=n)``: the final state only, the floor every metric path is
+  compared with;
+* ``evaluate`` with every metric of ``jaxsim.METRICS`` (stepinfo per segment, RMSE,
+  switches, energies, failure flags), and with the RMSE alone;
+* ``simulate(..., save_every=1)``: the whole stored trajectory, and the same followed by
+  ``summarize`` (the path every metric took before ``evaluate``);
+* the scipy loop a user would write instead (``solve_ivp`` LSODA at rtol 1e-5, the
+  fastest setting at least as accurate as dt = 1 ms, see bench_work_precision.py): one
+  run's wall time, as simulations per second against ``evaluate``'s.
+
+Then, each in a child process (its own peak RSS, compile included): ``evaluate`` of
+4096 runs with every metric, and a ``jaxsim sweep``-equivalent process (``run_sweep`` of
+the Monte Carlo definition, 1024 samples, one controller) against a bare process that
+only simulates the same 1024 parameter sets to the final state.
+
+    python benchmarks/bench_evaluate.py            # full sizes (~5 min on 2 cores)
+    python benchmarks/bench_evaluate.py --smoke
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FULL = dict(batch=1024, t_final=20.0, repeats=3, rss_batch=4096, sweep_n=1024, scipy_runs=2)
+SMOKE = dict(batch=16, t_final=0.05, repeats=1, rss_batch=32, sweep_n=16, scipy_runs=1)
+
+
+def child(what: str, cfg: dict) -> dict:
+    """One end-to-end process: wall time from process start (imports and compiles included) and peak RSS."""
+    import tempfile
+
+    t0 = time.perf_counter()
+    import _common as C  # noqa: I001  (float64)
+
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    import jaxsim
+    from jaxsim import sweep as sw
+
+    tf = cfg["t_final"]
+    if what == "evaluate_rss":
+        params, gains = C.default_scenario(cfg["rss_batch"], "float64")
+        m = jaxsim.evaluate(params, gains, jaxsim.paper_reference(), t_final=tf, dt=C.DT)
+        jax.block_until_ready(m)
+        out = {"batch": cfg["rss_batch"], "n_metrics": len(m), "rmse_mean": float(np.mean(m["rmse"]))}
+    else:
+        spec = sw.load_toml(str(C.ROOT / "studies" / "configs" / "monte_carlo.toml"))
+        spec = dataclasses.replace(spec, n=cfg["sweep_n"], controllers=("switched",), t_final=tf, name="bench")
+        if what == "sweep":
+            with tempfile.TemporaryDirectory() as d:
+                res = sw.run_sweep(spec, out_dir=d, progress=False)
+                out = {"rows": len(res), "rmse_mean": float(np.nanmean(res["rmse"]))}
+        elif what == "bare":  # the same parameter sets, final state only
+            table = sw.sample_table(spec)
+            params = dataclasses.replace(jaxsim.Params.default(), **{k: jax.numpy.asarray(table[k])
+                                                                     for k in table if k in jaxsim.PARAM_FIELDS})
+            gains = jaxsim.Gains.default()
+            n = round(tf / C.DT)
+            x = jaxsim.simulate(params, gains, jaxsim.paper_reference(), t_final=tf, dt=C.DT, save_every=n).x
+            out = {"rows": int(x.shape[0]), "final_theta1_mean": float(np.mean(np.asarray(x)[:, -1, 0]))}
+        else:
+            raise ValueError(what)
+    out["wall_s"] = time.perf_counter() - t0
+    out["peak_rss_mib"] = _peak_rss_mib()
+    return out
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident set [MiB]: VmHWM, which starts afresh at exec (Linux's
+    ``ru_maxrss`` keeps the parent's peak across fork + exec, so it would report the parent's)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _run_child(what: str, cfg_name: str) -> dict:
+    argv = [sys.executable, str(Path(__file__).resolve()), "--child", what, cfg_name]
+    proc = subprocess.run(argv, capture_output=True, text=True, env=os.environ.copy(), check=False)
+    if proc.returncode:
+        raise RuntimeError(f"{what}: {proc.stderr[-3000:]}")
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("@@"))
+    return json.loads(line[2:])
+
+
+def main(argv=None) -> dict:
+    import _common as C  # noqa: I001
+
+    import jax
+    import numpy as np
+
+    import jaxsim
+
+    args = C.base_parser(__doc__.split("\n\n")[0]).parse_args(argv)
+    cfg_name = "SMOKE" if args.smoke else "FULL"
+    cfg = dict(SMOKE if args.smoke else FULL)
+    if args.repeats:
+        cfg["repeats"] = args.repeats
+    b, tf = cfg["batch"], cfg["t_final"]
+    n = round(tf / C.DT)
+    params, gains = C.default_scenario(b, "float64")
+    ref = jaxsim.paper_reference()
+    segs = jaxsim.reference_segments(ref, tf)  # static segment starts: summarize under jit
+    rows = []
+
+    def add(label, fn):
+        C.say(f"{label} ...")
+        r = C.compile_and_time(fn, params, gains, repeats=cfg["repeats"])
+        out = r.pop("compiled")(params, gains)
+        rows.append({"path": label, "batch": b, "steps": n, "run_s": r["min_s"], "compile_s": r["compile_s"],
+                     "steps_per_s": b * n / r["min_s"], "cpu_over_wall": r["cpu_s"] / r["min_s"]})
+        return out
+
+    final = add("simulate, final state only",
+                lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=n).x[..., -1, 0])
+    every = add("evaluate, every metric", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT))
+    only = add("evaluate, rmse only", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT, metrics=["rmse"]))
+    add("simulate, save_every=1", lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1).x)
+    full = add("simulate save_every=1 + summarize",
+               lambda p, g: jaxsim.summarize(jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1), segs))
+    base = rows[0]["run_s"]
+    for r in rows:
+        r["over_final_state"] = r["run_s"] / base
+    # The streamed metrics are summarize's numbers.
+    diffs = []
+    for k in (k for k in every if k in full):
+        a, f = np.asarray(every[k], float), np.asarray(full[k], float)
+        assert np.array_equal(np.isnan(a), np.isnan(f)), k
+        ok = ~np.isnan(f)
+        if ok.any():
+            diffs.append(float(np.max(np.abs(a[ok] - f[ok]) / np.maximum(1.0, np.abs(f[ok])))))
+    agree = max(diffs)
+    np.testing.assert_array_equal(np.asarray(only["rmse"]), np.asarray(every["rmse"]))
+    del final
+
+    C.say("scipy loop (LSODA rtol 1e-5) ...")
+    import _scipy_loop
+
+    pv, gv = C.param_vector(params), C.gain_vector(C.gains_row(gains, 0))
+    t_eval = np.arange(n + 1) * C.DT
+    best = float("inf")
+    for _ in range(cfg["scipy_runs"]):
+        t0 = time.perf_counter()
+        _scipy_loop.solve(pv, gv, t_eval, method="LSODA", rtol=1e-5, t_final=tf)
+        best = min(best, time.perf_counter() - t0)
+    ev = next(r for r in rows if r["path"] == "evaluate, every metric")
+    scipy_row = {"path": "scipy solve_ivp loop, LSODA rtol 1e-5 (one run)", "batch": 1, "steps": n, "run_s": best,
+                 "sims_per_s": 1.0 / best}
+    ev["sims_per_s"] = b / ev["run_s"]
+    rows.append(scipy_row)
+
+    C.say("child processes: evaluate at the RSS batch, sweep and bare processes ...")
+    rss = _run_child("evaluate_rss", cfg_name)
+    sweep = _run_child("sweep", cfg_name)
+    bare = _run_child("bare", cfg_name)
+    procs = [{"process": f"evaluate, every metric, batch {rss['batch']}", **rss},
+             {"process": f"run_sweep, Monte Carlo, {sweep['rows']} samples", **sweep},
+             {"process": f"bare simulate, the same {bare['rows']} parameter sets", **bare}]
+    summary = {
+        "evaluate_all_over_final_state": ev["over_final_state"],
+        "evaluate_rmse_over_final_state": next(r for r in rows if r["path"] == "evaluate, rmse only")["over_final_state"],
+        "save_every_1_over_final_state": next(r for r in rows if r["path"] == "simulate, save_every=1")["over_final_state"],
+        "trajectory_and_summarize_over_evaluate": next(r for r in rows if r["path"].endswith("summarize"))["run_s"]
+        / ev["run_s"],
+        "max_rel_difference_evaluate_vs_summarize": agree,
+        "evaluate_vs_scipy_sims_per_s": ev["sims_per_s"] / scipy_row["sims_per_s"],
+        "evaluate_rss_batch_peak_mib": rss["peak_rss_mib"],
+        "sweep_process_over_bare_process": sweep["wall_s"] / bare["wall_s"],
+        "devices": len(jax.local_devices()),
+        "dtype": "float64",
+    }
+    md = (f"Default scenario, float64, {summary['devices']} host device(s); batch {b}, {n} steps unless noted; "
+          "compiled ahead of time, run time = minimum over repeats; ratios are to the final-state simulate "
+          "measured in this run.\n\n"
+          + C.md_table(rows, ["path", "batch", "steps", "run_s", "compile_s", "steps_per_s", "cpu_over_wall",
+                              "over_final_state", "sims_per_s"])
+          + "\nWhole processes (imports and compiles included):\n\n"
+          + C.md_table(procs, ["process", "wall_s", "peak_rss_mib"])
+          + "\nSummary: " + json.dumps(summary, default=str) + "\n")
+    payload = {"smoke": bool(args.smoke), "config": cfg, "rows": rows, "processes": procs, "summary": summary}
+    C.write_results("bench_evaluate", payload, args.out, md)
+    print(md)
+    return payload
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["--child"]:
+        sys.path.insert(0, str(HERE))
+        print("@@" + json.dumps(child(sys.argv[2], globals()[sys.argv[3]])))
+    else:
+        main()
