@@ -447,6 +447,23 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def run_child(script: str | Path, *argv: str, env: dict | None = None) -> dict:
+    """Run ``python script --child *argv`` in a fresh process; return the JSON it prints after ``@@``.
+
+    For measurements that need their own process: a device setup made before JAX
+    starts, a CPU affinity, or a peak RSS of their own.
+    """
+    import sys
+
+    cmd = [sys.executable, str(Path(script).resolve()), "--child", *argv]
+    proc = subprocess.run(cmd, env=os.environ.copy() if env is None else env, capture_output=True, text=True,
+                          check=False)
+    if proc.returncode:
+        raise RuntimeError(f"{Path(script).name} {' '.join(argv)}: {proc.stderr[-3000:]}")
+    line = next(l for l in proc.stdout.splitlines() if l.startswith("@@"))
+    return json.loads(line[2:])
+
+
 def say(*args: Any) -> None:
     """Print and flush (progress of long runs)."""
     print(*args, flush=True)

@@ -27,8 +27,6 @@ only simulates the same 1024 parameter sets to the final state.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -93,15 +91,6 @@ def _peak_rss_mib() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def _run_child(what: str, cfg_name: str) -> dict:
-    argv = [sys.executable, str(Path(__file__).resolve()), "--child", what, cfg_name]
-    proc = subprocess.run(argv, capture_output=True, text=True, env=os.environ.copy(), check=False)
-    if proc.returncode:
-        raise RuntimeError(f"{what}: {proc.stderr[-3000:]}")
-    line = next(l for l in proc.stdout.splitlines() if l.startswith("@@"))
-    return json.loads(line[2:])
 
 
 def main(argv=None) -> dict:
@@ -171,9 +160,9 @@ def main(argv=None) -> dict:
     rows.append(scipy_row)
 
     C.say("child processes: evaluate at the RSS batch, sweep and bare processes ...")
-    rss = _run_child("evaluate_rss", cfg_name)
-    sweep = _run_child("sweep", cfg_name)
-    bare = _run_child("bare", cfg_name)
+    rss = C.run_child(__file__, "evaluate_rss", cfg_name)
+    sweep = C.run_child(__file__, "sweep", cfg_name)
+    bare = C.run_child(__file__, "bare", cfg_name)
     procs = [{"process": f"evaluate, every metric, batch {rss['batch']}", **rss},
              {"process": f"run_sweep, Monte Carlo, {sweep['rows']} samples", **sweep},
              {"process": f"bare simulate, the same {bare['rows']} parameter sets", **bare}]

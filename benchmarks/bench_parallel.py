@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -121,12 +120,9 @@ def measure(cfg: dict, what: str) -> dict:
 
 def _child(what: str, cfg_name: str, env: dict, pin: bool = False) -> dict:
     """Run ``measure`` in a fresh process with ``env`` (and pinned to one core)."""
-    argv = [sys.executable, str(Path(__file__).resolve()), "--child", what, cfg_name] + (["--pin"] if pin else [])
-    proc = subprocess.run(argv, env=env, capture_output=True, text=True)
-    if proc.returncode:
-        raise RuntimeError(f"{what}: {proc.stderr[-3000:]}")
-    line = next(l for l in proc.stdout.splitlines() if l.startswith("@@"))
-    return json.loads(line[2:])
+    import _common as C
+
+    return C.run_child(__file__, what, cfg_name, *(["--pin"] if pin else []), env=env)
 
 
 def main(argv=None) -> dict:
