@@ -81,6 +81,11 @@ from ._summary import rmse as rmse
 from ._summary import summarize as summarize
 from ._evaluate import evaluate as evaluate
 
+# Identification from measured data
+from ._identify import IdentifyResult as IdentifyResult
+from ._identify import identify as identify
+from ._identify import measured_trajectory as measured_trajectory
+
 # Linearisation and the open pidtune
 from ._linearize import StateSpace as StateSpace
 from ._linearize import freqresp as freqresp

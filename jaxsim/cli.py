@@ -49,6 +49,7 @@ COMMANDS = {
     "simulate": ("jaxsim._cli_simulate", "one closed-loop run on the default preset (metrics + plot)"),
     "sweep": ("jaxsim._cli_sweep", "run a sweep defined in a TOML file"),
     "tune": ("jaxsim._cli_tune", "tune the PID gains by gradient descent (optax) over a batch of plants"),
+    "identify": ("jaxsim._cli_identify", "estimate the backlash B (and other Params fields) from a measured run (CSV)"),
 }
 
 EXIT_ERROR = 1
