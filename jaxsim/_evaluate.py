@@ -139,9 +139,9 @@ class MetricsObserver:
         false = jnp.zeros(shape, bool)
         zt = jnp.zeros((), dtype)
         n_seg = len(self.starts)
-        # Each segment's level: the reference at its last sample (summarize's yfinal).
-        yfinal = jnp.stack([ref_at(int(i)) if i >= 0 else jnp.asarray(jnp.nan, dtype)
-                            for i in self.last_index]) if n_seg else jnp.zeros((0,), dtype)
+        # Each segment's level: the reference at its middle sample (summarize's yfinal).
+        yfinal = jnp.stack([ref_at((int(a) + int(b) + 1) // 2) if b >= 0 else jnp.asarray(jnp.nan, dtype)
+                            for a, b in zip(self.first_index, self.last_index)]) if n_seg else jnp.zeros((0,), dtype)
         glob = dict(sse=zero, max_err=zero, switches=izero, entries=izero, gap_n=izero, pk_vd=zero, pk_va=zero,
                     pk_id=zero, pk_ia=zero, s_pd=zero, s_pa=zero, s_fd=zero, s_fa=zero, over=zero, direction=zero,
                     prev_mode=izero, prev_y=zero, prev_r=zt)

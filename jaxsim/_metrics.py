@@ -495,8 +495,9 @@ def segment_stepinfo(
 
     * ``yinit`` = ``y`` at the segment's first sample (the output when the reference
       jumps; for a continuous state this is still the previous segment's response);
-    * ``yfinal`` = ``ref`` at the segment's last sample (the segment's level, read where
-      a rounding of the jump time cannot reach);
+    * ``yfinal`` = ``ref`` at the segment's middle sample (the segment's level, read where
+      neither a rounding of the jump time nor a jump at the last sample, e.g. a square
+      wave reversing exactly at t_final, can reach);
     * times are measured from ``segment_starts[k]``, so e.g. the second segment's
       settling time is the time since the reversal, not since t = 0;
     * only the segment's own samples enter (masked reductions, no traced slicing), so a
@@ -553,7 +554,8 @@ def segment_stepinfo(
         mask = (t >= start - eps * (1 + jnp.abs(start))) & (t < end_adj)
         first, _ = _first_index(mask)
         last = jnp.clip(_last_index(mask), 0, n - 1)
-        return _stepinfo_masked(t - start, y, mask, y[first], ref[last], st, limits, bool(interpolate))
+        level = ref[(first + last + 1) // 2]
+        return _stepinfo_masked(t - start, y, mask, y[first], level, st, limits, bool(interpolate))
 
     return jax.vmap(one)(starts, ends)
 

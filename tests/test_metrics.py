@@ -518,6 +518,19 @@ def test_segment_sample_one_ulp_early_belongs_to_new_segment():
     np.testing.assert_allclose(early.rise_time, exact.rise_time, rtol=1e-12)
 
 
+def test_segment_level_ignores_a_jump_at_the_last_sample():
+    """A square wave reversing exactly at t_final puts the next level on the last sample;
+    the last segment's level (yfinal) is still its own, so nothing else changes."""
+    t, y, ref = two_segment_data()
+    exact = segment_jit(t, y, ref, (0.0, 10.0))
+    jumped = ref.copy()
+    jumped[-1] = 1.0 - jumped[-1]
+    late = segment_jit(t, y, jumped, (0.0, 10.0))
+    for name in exact._fields:
+        np.testing.assert_array_equal(getattr(late, name), getattr(exact, name), err_msg=name)
+    assert np.all(np.isfinite(np.asarray(late.settling_time)))
+
+
 def test_segment_stepinfo_vmaps_over_responses():
     t, y, ref = two_segment_data()
     ys = np.stack([y, 0.9 * y, 1.1 * y])
