@@ -13,6 +13,13 @@ the temporaries stay below ``--max-temp-gib`` (default 6 GiB).
 
     python benchmarks/bench_gradient.py            # full sizes (several minutes)
     python benchmarks/bench_gradient.py --smoke
+    python benchmarks/bench_gradient.py --streamed --out results/tuning   # the tuning loss
+
+``--streamed`` measures the tuning loss instead (``jaxsim.tuning.make_loss``: the mean
+RMSE over a batch of plants, streamed through the run by ``jaxsim.evaluate``, no stored
+trajectory) and its value-and-gradient with respect to the nine log-gains, by reverse mode
+(with and without checkpointing) and by forward mode (nine tangents), at batches 16, 256
+and 4096: run time over the forward run's, and compile times.
 """
 
 from __future__ import annotations
@@ -44,10 +51,84 @@ def _fn(kind: str, t_final: float):
     return C.value_and_grad_fn(t_final=t_final, checkpoint=(kind == "grad, checkpoint"))
 
 
+STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=1,
+                kinds=["forward", "reverse", "reverse, checkpoint", "forward mode"])
+STREAMED_SMOKE = dict(batches=[2], t_final=0.02, horizons=[0.02], horizon_batch=2, repeats=1,
+                      kinds=["forward", "reverse", "forward mode"])
+
+
+def _streamed_fn(kind: str, batch: int, t_final: float):
+    """The tuning loss (jaxsim.evaluate inside) or its value-and-gradient, jitted, and its args."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from jaxsim import Gains, Params
+    from jaxsim.tuning import make_gain_map, make_loss, value_and_grad_fn
+
+    p = Params.default()
+    plants = dataclasses.replace(p, B=jnp.geomspace(2.5e-5, 4e-4, batch))
+    gm = make_gain_map(Gains.default(), "all", "log")
+    loss = make_loss(plants, gain_map=gm, t_final=t_final, dt=C.DT, checkpoint=(kind == "reverse, checkpoint"))
+    if kind == "forward":
+        f = lambda th, pl: loss(th, pl)[0]
+    else:
+        vg = value_and_grad_fn(loss, "forward" if kind == "forward mode" else "reverse")
+        f = lambda th, pl: _vg_out(vg(th, pl))
+    return jax.jit(f), (jnp.zeros(9), plants)
+
+
+def _vg_out(out):
+    (value, _), grad = out
+    return value, grad
+
+
+def streamed(args) -> dict:
+    import time
+
+    cfg = STREAMED_SMOKE if args.smoke else STREAMED
+    repeats = args.repeats or cfg["repeats"]
+    rows = []
+    runs = [(b, cfg["t_final"]) for b in cfg["batches"]]
+    runs += [(cfg["horizon_batch"], h) for h in cfg["horizons"] if (cfg["horizon_batch"], h) not in runs]
+    for batch, t_final in runs:
+        fwd = fwd_cpu = None
+        for kind in cfg["kinds"]:
+            f, a = _streamed_fn(kind, batch, t_final)
+            t0 = time.perf_counter()
+            compiled = f.lower(*a).compile()
+            t_compile = time.perf_counter() - t0
+            r = C.time_call(lambda: compiled(*a), repeats)
+            fwd = r["min_s"] if kind == "forward" else fwd
+            fwd_cpu = r["cpu_s"] if kind == "forward" else fwd_cpu
+            rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
+                         "run_s": r["min_s"], "over_forward": r["min_s"] / fwd, "cpu_s": r["cpu_s"],
+                         "cpu_over_forward": r["cpu_s"] / fwd_cpu, "compile_s": t_compile,
+                         **_memory(compiled)})
+            C.say(rows[-1])
+    md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
+          "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
+          "float64, dt = 1 ms. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
+          "over_forward: run time over the forward run's at the same batch and horizon; compile_s: "
+          "lowering and compiling the jitted function (wall).\n\n"
+          + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "cpu_s", "cpu_over_forward",
+                              "compile_s", "temp_mib"]))
+    payload = {"config": cfg, "smoke": args.smoke, "rows": rows}
+    path = C.write_results("bench_gradient_streamed", payload, args.out, md)
+    md_path = path.with_suffix(".md")  # the header names the script that wrote it
+    md_path.write_text(md_path.read_text().replace("benchmarks/bench_gradient_streamed.py",
+                                                   "benchmarks/bench_gradient.py --streamed", 1))
+    return payload
+
+
 def main(argv=None) -> dict:
     parser = C.base_parser(__doc__.split("\n\n")[0])
     parser.add_argument("--max-temp-gib", type=float, default=6.0, help="time only configurations below this")
+    parser.add_argument("--streamed", action="store_true",
+                        help="the tuning loss (jaxsim.evaluate) at batches 16 / 256 / 4096 instead")
     args = parser.parse_args(argv)
+    if args.streamed:
+        return streamed(args)
     cfg = SMOKE if args.smoke else FULL
     repeats = args.repeats or cfg["repeats"]
     load_start = C.load_average()

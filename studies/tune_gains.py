@@ -1,26 +1,32 @@
-"""Gain tuning study: robust tuning of the switched PID by gradient descent through the
-closed loop, against gradient-free baselines; gradient accuracy across mode switches;
-memory of the reverse-mode gradient.
+"""Gain tuning study: every tuner of jaxsim.tuning against CPU time on held-out plants, with
+the margin constraint; gradient accuracy through mode switches and saturation; memory of
+the reverse-mode gradient; determinism of the tuned gains across threading.
 
-    python studies/tune_gains.py            # the tuning part (~5 min on 2 CPU cores)
-    python studies/tune_gains.py all        # all three parts
+    python studies/tune_gains.py            # the tuning part (~12 min on 2 shared CPU cores)
+    python studies/tune_gains.py all        # all four parts
     python studies/tune_gains.py --help
 
-Three parts, each writing Markdown / CSV tables (and one figure) to the output folder
+Four parts, each writing Markdown / CSV tables (and one figure) to the output folder
 (default results/tuning/; see docs/tuning.md for what each shows):
 
 * ``tune``: robust tuning of the nine switched-PID gains for the expected RMSE over
   backlash sizes B ~ LogUniform(BACKLASH_RANGE) (training sample), from
-  ``Gains.default()``; Adam with reverse-mode gradients against scipy's Nelder-Mead
-  (and optionally random search) on the same loss, at the same number of simulations and
-  at the same compute; held-out evaluation (RMSE, step metrics, divergence), linearised
-  margins and closed-loop poles of the tuned gains (``jaxsim.loop_margins``).
-* ``gradients``: the gradient of the RMSE through hard and smoothed mode switches against
-  finite differences, both of the simulator's own loss (a step-size scan) and of the
-  event-located scipy integrator ``jaxsim.scipy_sim`` (the continuous-time truth).
+  ``Gains.default()``, with the robustness constraint (every mode loop: phase margin
+  >= 30 deg, peak sensitivity <= 2, as a quadratic penalty). Adam, L-BFGS and
+  Levenberg-Marquardt get a budget of process CPU seconds, Nelder-Mead five times it,
+  random search and CMA-ES twice it. The best-so-far gains of every tuner along its CPU
+  time are evaluated on the held-out plants (convergence.png, curves.csv), and at equal
+  compute (comparison.md); held-out step metrics, linearised margins and closed-loop
+  poles of the final gains (``jaxsim.loop_margins``).
+* ``gradients``: the gradient of the RMSE through hard and smoothed mode switches, with
+  the clamp and with the back-calculation anti-windup, against finite differences, both
+  of the simulator's own loss (a step-size scan) and of the event-located scipy
+  integrator ``jaxsim.scipy_sim`` (the continuous-time truth).
 * ``memory``: compiled temporary memory and run time of the value-and-gradient for a
   batch of 64 plants over the 20 s horizon: reverse mode with and without
   checkpointing, and forward mode.
+* ``determinism``: one tuner for a fixed number of iterations in two fresh processes,
+  XLA's default threading and a single thread; the tuned gains compared.
 
 Everything runs in float64 unless ``--float32`` is given.
 """
@@ -49,27 +55,44 @@ TRAIN_SEED, TEST_SEED = 0, 1
 # Period [s] of the sampled (zero-order-hold) controller of the held-out robustness check.
 SAMPLED_PERIOD = 5e-3
 DEFAULT_OUT = os.path.join("results", "tuning")
+METHODS = ("adam", "lbfgs", "levenberg-marquardt", "nelder-mead", "random", "cma-es")
+GRADIENT_METHODS = ("adam", "lbfgs", "levenberg-marquardt")
+LABELS = {"adam": "Adam (reverse mode)", "lbfgs": "L-BFGS (zoom line search)",
+          "levenberg-marquardt": "Levenberg-Marquardt (forward-mode Jacobian)", "nelder-mead": "Nelder-Mead",
+          "random": "random search", "cma-es": "CMA-ES (pycma)"}
+# Margin tolerance of the "meets the constraint" verdict: the penalty is quadratic, so a
+# tuned loop may sit a hair past the bound.
+PM_TOL, MS_TOL = 0.5, 0.02
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("part", nargs="?", default="tune", choices=("tune", "gradients", "memory", "all"),
+    parser.add_argument("part", nargs="?", default="tune",
+                        choices=("tune", "gradients", "memory", "determinism", "all"),
                         help="which part of the study to run (default: tune)")
     parser.add_argument("--out", default=DEFAULT_OUT, help=f"output folder (default: {DEFAULT_OUT}; --quick: out/tuning_quick)")
-    parser.add_argument("--steps", type=int, default=40, help="optimiser steps (default 40)")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS,
+                        help="tuners to compare (default: all six)")
+    parser.add_argument("--budget", type=float, default=30.0,
+                        help="process CPU seconds of each gradient tuner (default 30)")
+    parser.add_argument("--nm-factor", type=float, default=5.0,
+                        help="Nelder-Mead's budget in units of --budget (default 5)")
+    parser.add_argument("--gf-factor", type=float, default=2.0,
+                        help="random search's and CMA-ES's budget in units of --budget (default 2)")
     parser.add_argument("--lr", type=float, default=0.1, help="Adam learning rate on log-gains (default 0.1)")
+    parser.add_argument("--margin-weight", type=float, default=1.0,
+                        help="weight of the margin penalty [rad/deg^2] (default 1: a near-hard wall; 0: unconstrained)")
+    parser.add_argument("--min-pm", type=float, default=30.0, help="phase margin bound [deg] (default 30)")
+    parser.add_argument("--max-ms", type=float, default=2.0, help="peak sensitivity bound (default 2)")
     parser.add_argument("--n-train", type=int, default=16, help="training plants (default 16)")
     parser.add_argument("--n-test", type=int, default=128, help="held-out plants (default 128)")
     parser.add_argument("--t-final", type=float, default=20.0, help="horizon [s] (default 20, paper reference)")
     parser.add_argument("--dt", type=float, default=1e-3, help="RK4 step [s] (default 1e-3)")
-    parser.add_argument("--risk", choices=("mean", "cvar", "max"), default="mean",
-                        help="aggregation over the training plants (default mean = expected RMSE)")
-    parser.add_argument("--alpha", type=float, default=0.8, help="CVaR level (default 0.8: the worst 20 %%)")
     parser.add_argument("--mask", default="all", help="free gains: all, drive, anti_drive, or e.g. kp0,kd0")
-    parser.add_argument("--gradient", choices=("reverse", "forward"), default="reverse")
     parser.add_argument("--temperature", type=float, default=None,
                         help="mode_temperature [rad] for training (default: hard switch)")
-    parser.add_argument("--random-search", action="store_true", help="also run random search (compute-matched)")
-    parser.add_argument("--no-compare", action="store_true", help="skip the gradient-free baselines")
+    parser.add_argument("--det-method", default="lbfgs", choices=METHODS,
+                        help="tuner of the determinism check (default lbfgs, the best gradient tuner of the study)")
+    parser.add_argument("--det-steps", type=int, default=8, help="its fixed number of iterations (default 8)")
     parser.add_argument("--float32", action="store_true", help="run in float32 (default float64)")
     parser.add_argument("--quick", action="store_true", help="tiny smoke-test configuration (seconds)")
 
@@ -80,13 +103,15 @@ def run(args: argparse.Namespace) -> int:
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
     if args.quick:
-        args.steps, args.n_train, args.n_test, args.t_final = min(args.steps, 3), 2, 4, min(args.t_final, 1.0)
+        args.budget, args.n_train, args.n_test, args.t_final = min(args.budget, 1.0), 2, 4, min(args.t_final, 1.0)
+        args.det_steps = min(args.det_steps, 2)
         if args.out == DEFAULT_OUT:  # never overwrite the committed results with a smoke test
             args.out = os.path.join("out", "tuning_quick")
     os.makedirs(args.out, exist_ok=True)
-    parts = ("tune", "gradients", "memory") if args.part == "all" else (args.part,)
+    parts = ("tune", "gradients", "memory", "determinism") if args.part == "all" else (args.part,)
     for part in parts:
-        {"tune": tuning_study, "gradients": gradient_study, "memory": memory_study}[part](args)
+        {"tune": tuning_study, "gradients": gradient_study, "memory": memory_study,
+         "determinism": determinism_study}[part](args)
     return 0
 
 
@@ -215,11 +240,41 @@ def linear_margins(params, gains):
 # --------------------------------------------------------------------------------------
 
 
+def _budgets(args):
+    """CPU-second budget of each method: the gradient methods get --budget, Nelder-Mead
+    --nm-factor times it, random search and CMA-ES --gf-factor times it."""
+    out = {}
+    for m in args.methods:
+        f = 1.0 if m in GRADIENT_METHODS else (args.nm_factor if m == "nelder-mead" else args.gf_factor)
+        out[m] = args.budget * f
+    return out
+
+
+def run_method(method, train, g0, ref, *, budget, args, sim, margin, steps=None):
+    """One tuner on the training batch, stopped by a process-CPU budget [s] (or ``steps``)."""
+    from jaxsim.tuning import tune_lbfgs, tune_levenberg_marquardt
+
+    n = 10**6 if steps is None else steps
+    budget = None if steps is not None else budget
+    common = dict(mask=args.mask, max_time=budget, **margin)
+    if method == "adam":
+        return tune(train, g0, ref, steps=n, learning_rate=args.lr, gradient="reverse", **common, **sim)
+    if method == "lbfgs":
+        return tune_lbfgs(train, g0, ref, steps=n, **common, **sim)
+    if method == "levenberg-marquardt":
+        # The residuals on a 10 ms grid (save_every=10): the Jacobian's tangents are stored
+        # trajectories; forward mode needs no checkpointing.
+        lm_sim = {k: v for k, v in sim.items() if k != "checkpoint"}
+        return tune_levenberg_marquardt(train, g0, ref, steps=n, save_every=10, **common, **lm_sim)
+    return tune_gradient_free(train, g0, ref, max_evals=n, method=method, seed=0, **common, **sim)
+
+
 def tuning_study(args) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from jaxsim import Gains, Params, paper_reference
+    from jaxsim import Gains, Params, paper_reference, simulate
+    from jaxsim.tuning import margin_plants, mode_margins
 
     t_start = time.perf_counter()
     base = Params.default()
@@ -231,100 +286,176 @@ def tuning_study(args) -> dict:
     sim = dict(t_final=args.t_final, dt=args.dt, checkpoint=True)
     if args.temperature is not None:
         sim["mode_temperature"] = args.temperature
-    common = dict(mask=args.mask, risk=args.risk, cvar_alpha=args.alpha)
+    margin = dict(margin_weight=args.margin_weight, min_phase_margin=args.min_pm, max_sensitivity=args.max_ms)
+    budgets = _budgets(args)
     print(f"tuning study: {args.n_train} training / {args.n_test} held-out plants, B ~ LogUniform"
           f"[{BACKLASH_RANGE[0]:g}, {BACKLASH_RANGE[1]:g}] m, paper reference, {args.t_final:g} s, RK4 dt = "
-          f"{args.dt:g} s, {_dtype_name(dtype)}, loss = {args.risk} RMSE", flush=True)
+          f"{args.dt:g} s, {_dtype_name(dtype)}, loss = mean RMSE + {args.margin_weight:g} x margin penalty "
+          f"(PM >= {args.min_pm:g} deg, Ms <= {args.max_ms:g}); CPU budgets {budgets}", flush=True)
 
-    # Cost of one value-and-gradient in forward-run equivalents (same batch, both compiled).
-    gmap = make_gain_map(g0, args.mask, "log")
-    loss = make_loss(train, ref, gain_map=gmap, risk=args.risk, cvar_alpha=args.alpha, **sim)
-    f_loss = jax.jit(loss)
-    f_vg = jax.jit(value_and_grad_fn(loss, args.gradient))
-    theta0 = jnp.zeros((gmap.size,), dtype)
-    jax.block_until_ready(f_loss(theta0, train))
-    jax.block_until_ready(f_vg(theta0, train))
-    # CPU time of this process, interleaved, medians of 5: the ratio should not depend on
-    # what else runs on a shared machine (the wall clock is reported too).
-    fwd_times, vg_times, fwd_wall, vg_wall = [], [], [], []
-    for _ in range(5):
-        fwd_times.append(_timeit(lambda: f_loss(theta0, train), 1, time.process_time))
-        vg_times.append(_timeit(lambda: f_vg(theta0, train), 1, time.process_time))
-        fwd_wall.append(_timeit(lambda: f_loss(theta0, train), 1))
-        vg_wall.append(_timeit(lambda: f_vg(theta0, train), 1))
-    t_fwd, t_vg = statistics.median(fwd_times), statistics.median(vg_times)
-    ratio = t_vg / t_fwd
-    print(f"  CPU time: one loss {t_fwd:.3f} s, one value-and-gradient ({args.gradient}) {t_vg:.3f} s "
-          f"= {ratio:.2f} forward runs (wall: {statistics.median(fwd_wall):.3f} s, "
-          f"{statistics.median(vg_wall):.3f} s)", flush=True)
+    # Held-out evaluation: mean RMSE over the test plants, one compiled forward run per gain set.
+    @jax.jit
+    def held_out(kp, ki, kd):
+        traj = simulate(test, dataclasses.replace(g0, kp=kp, ki=ki, kd=kd), ref, t_final=args.t_final, dt=args.dt)
+        rm = per_plant_loss(traj, horizon=args.t_final).rmse
+        return jnp.mean(jnp.where(traj.diverged, jnp.nan, rm)), jnp.sum(traj.diverged)
+
+    plants = margin_plants(train)
+    margins_c = jax.jit(mode_margins)
 
     results = {}
-    t0 = time.perf_counter()
-    results["adam"] = tune(train, g0, ref, steps=args.steps, learning_rate=args.lr, gradient=args.gradient,
-                           verbose=max(1, args.steps // 8), **common, **sim)
-    t_adam = time.perf_counter() - t0
-    budgets = {}
-    if not args.no_compare:
-        n_equal_compute = max(args.steps + 1, int(round((args.steps) * ratio)) + 1)
-        budgets = {"nelder-mead (same count)": args.steps + 1, "nelder-mead (same compute)": n_equal_compute}
-        if args.random_search:
-            budgets["random search (same compute)"] = n_equal_compute
-        for name, budget in budgets.items():
-            method = "random" if name.startswith("random") else "nelder-mead"
-            print(f"  {name}: {budget} loss evaluations", flush=True)
-            results[name] = tune_gradient_free(train, g0, ref, max_evals=budget, method=method,
-                                               verbose=max(1, budget // 6), **common, **sim)
+    for m in args.methods:
+        t0 = time.perf_counter()
+        print(f"  {LABELS[m]}: {budgets[m]:g} s of CPU", flush=True)
+        results[m] = run_method(m, train, g0, ref, budget=budgets[m], args=args, sim=sim, margin=margin)
+        h = results[m].history
+        print(f"    {len(h.loss)} rows, {int(h.n_simulations[-1])} runs, cpu {h.cpu_time[-1]:.1f} s, wall "
+              f"{time.perf_counter() - t0:.0f} s (compile {results[m].compile_time:.1f} s); train loss "
+              f"{h.loss[0]:.5f} -> {results[m].loss:.5f} ({results[m].stop_reason})", flush=True)
 
-    print("  held-out evaluation ...", flush=True)
+    # Best-so-far gains of each method on a grid of CPU times; their held-out RMSE and margins.
+    top = max(budgets.values())
+    grid = np.unique(np.concatenate([np.geomspace(top / 200, top, 16), [args.budget * f for f in (0.25, 0.5, 1, 2, 5)]]))
+    cache, curves = {}, {}
+
+    def point(m, row):
+        key = (m, row)
+        if key not in cache:
+            g = results[m].history.gains
+            kp, ki, kd = (jnp.asarray(np.asarray(getattr(g, n))[row]) for n in ("kp", "ki", "kd"))
+            rm, nd = held_out(kp, ki, kd)
+            mm = margins_c(plants, dataclasses.replace(g0, kp=kp, ki=ki, kd=kd))
+            pm, ms = np.asarray(mm.phase_margin), np.asarray(mm.sensitivity_peak)
+            cache[key] = dict(held_out=float(rm), n_diverged=int(nd), pm_min=float(np.min(pm)),
+                              ms_max=float(np.max(ms)), train=float(results[m].history.loss[row]),
+                              meets=bool(np.min(pm) >= args.min_pm - PM_TOL and np.max(ms) <= args.max_ms + MS_TOL))
+        return cache[key]
+
+    def best_row(m, cpu):
+        h = results[m].history
+        ok = np.flatnonzero((h.cpu_time <= cpu) & np.isfinite(h.loss))
+        if ok.size == 0:
+            return None
+        return int(ok[np.argmin(h.loss[ok])])
+
+    for m in args.methods:
+        h = results[m].history
+        pts = []
+        for c in grid:
+            if c > h.cpu_time[-1] * 1.0001 and c > budgets[m] * 1.0001:
+                break
+            r = best_row(m, c)
+            if r is not None:
+                pts.append(dict(cpu=float(c), row=r, **point(m, r)))
+        curves[m] = pts
+    print(f"  held-out curves: {len(cache)} gain sets evaluated", flush=True)
+
+    # Equal compute: every method's best at the gradient budget; Nelder-Mead also at 2x and 5x.
+    table = []
+    for m in args.methods:
+        factors = (1.0,) + ((2.0, args.nm_factor) if m == "nelder-mead" else ())
+        for f in factors:
+            c = args.budget * f
+            if c > budgets[m] * 1.0001:
+                continue
+            r = best_row(m, c)
+            h = results[m].history
+            used = np.flatnonzero(h.cpu_time <= c)
+            table.append(dict(method=m, factor=f, cpu=c, row=r, n_sim=int(h.n_simulations[used[-1]]),
+                              **point(m, r)))
+
+    print("  held-out step metrics of the final gains ...", flush=True)
     ts = SAMPLED_PERIOD if round(SAMPLED_PERIOD / args.dt) * args.dt == SAMPLED_PERIOD else None
     kw = dict(t_final=args.t_final, dt=args.dt, sampled_period=ts)
     evals = {"default gains": held_out_metrics(test, g0, ref, **kw)}
-    for name, r in results.items():
-        evals[name] = held_out_metrics(test, r.gains, ref, **kw)
-    margins = {"default gains": linear_margins(base, g0)}
-    margins.update({name: linear_margins(base, r.gains) for name, r in results.items()})
+    for m, r in results.items():
+        evals[m] = held_out_metrics(test, r.gains, ref, **kw)
+    lin = {"default gains": linear_margins(base, g0)}
+    lin.update({m: linear_margins(base, r.gains) for m, r in results.items()})
 
-    _write_tuning_outputs(args, dtype, ratio, t_fwd, t_vg, t_adam, results, budgets, evals, margins, g0, train, test)
+    verdict = _verdict(args, table, budgets)
+    _write_tuning_outputs(args, dtype, budgets, results, table, curves, evals, lin, g0, verdict)
     if not args.quick:
-        _plot_convergence(args, ratio, results, evals, test, g0)
+        _plot_convergence(args, results, curves, budgets)
     print(f"tuning study done in {time.perf_counter() - t_start:.0f} s")
-    return dict(results=results, evals=evals, margins=margins, ratio=ratio)
+    return dict(results=results, evals=evals, margins=lin, table=table, curves=curves, verdict=verdict)
 
 
-def _write_tuning_outputs(args, dtype, ratio, t_fwd, t_vg, t_adam, results, budgets, evals, margins, g0, train, test):
+def _verdict(args, table, budgets):
+    """Does the best gradient method, at its budget and meeting the margins, reach a held-out
+    RMSE at least as low as Nelder-Mead's best up to nm_factor x that budget?"""
+    grad = [r for r in table if r["method"] in GRADIENT_METHODS and r["meets"]]
+    nm = [r for r in table if r["method"] == "nelder-mead"]
+    if not grad or not nm:
+        return None
+    g = min(grad, key=lambda r: r["held_out"])
+    n = min(nm, key=lambda r: r["held_out"])
+    nm_meets = [r for r in nm if r["meets"]]
+    n_ok = min(nm_meets, key=lambda r: r["held_out"]) if nm_meets else None
+    return dict(best_gradient=g, best_nm=n, best_nm_meeting=n_ok, wins=g["held_out"] <= n["held_out"])
+
+
+def _write_tuning_outputs(args, dtype, budgets, results, table, curves, evals, lin, g0, verdict):
     cfg = (f"{args.n_train} training plants (seed {TRAIN_SEED}), {args.n_test} held-out plants (seed {TEST_SEED}), "
            f"B ~ LogUniform[{BACKLASH_RANGE[0]:g}, {BACKLASH_RANGE[1]:g}] m, other parameters at the preset; "
            f"paper reference (1 rad, 0 rad from 10 s), {args.t_final:g} s, RK4 dt = {args.dt:g} s, "
-           f"{_dtype_name(dtype)}; training loss = {args.risk} of the per-plant RMSE; "
-           f"free gains: {args.mask}; log-gain parameterisation; "
-           f"{'hard mode switch' if args.temperature is None else f'mode_temperature = {args.temperature:g} rad'}.")
-    lines = ["# Gain tuning: comparison on held-out plants\n", cfg + "\n"]
-    lines.append(f"\nCost (process CPU time, median of 5): one batched loss {t_fwd:.3f} s, one value-and-gradient "
-                 f"({args.gradient} mode, checkpointed) {t_vg:.3f} s, i.e. {ratio:.2f} forward runs; this ratio "
-                 f"sets the compute-matched budget. Adam ({args.steps} steps, lr {args.lr:g}) took {t_adam:.0f} s "
-                 "of wall time including compilation.\n")
-    if budgets:
-        lines.append("Gradient-free budgets (one evaluation = one batched forward simulation): "
-                     + "; ".join(f"{k}: {v} evaluations ({results[k].history.wall_time[-1]:.0f} s wall)"
-                                 for k, v in budgets.items()) + ".\n")
-    header = ["gains", "train loss [rad]", "held-out mean RMSE [rad]", "std", "CVaR20 [rad]", "max [rad]",
-              "diverged", "rise 0-10 s [s]", "settling 0-10 s [s]", "overshoot 0-10 s [%]", "settling 10-20 s [s]",
+           f"{_dtype_name(dtype)}; training loss = mean of the per-plant RMSE + {args.margin_weight:g} rad/deg^2 x "
+           f"margin penalty (every mode loop, linearised on the training batch's nominal plant: phase margin >= "
+           f"{args.min_pm:g} deg, peak sensitivity Ms <= {args.max_ms:g}); free gains: {args.mask}; log-gain "
+           f"parameterisation; "
+           f"{'hard mode switch' if args.temperature is None else f'mode_temperature = {args.temperature:g} rad'}; "
+           "clamp anti-windup.")
+    lines = ["# Gain tuning: every tuner against CPU time, on held-out plants\n\n", cfg + "\n\n"]
+    lines.append("Budgets (process CPU seconds after compiling, all threads; each tuner stops at the first check "
+                 "past its budget): " + "; ".join(f"{LABELS[m]} {b:g} s" for m, b in budgets.items())
+                 + ". Adam: learning rate " + f"{args.lr:g}" + " on the log-gains. L-BFGS: memory 10, zoom line "
+                 "search (strong Wolfe). Levenberg-Marquardt: residuals on a 10 ms grid, Jacobian by forward mode "
+                 "(9 tangents). Nelder-Mead: scipy, adaptive, initial simplex 0.1. Random search: Gaussian "
+                 "proposals, sigma 0.1. CMA-ES: pycma, sigma0 0.1, default population 4 + 3 ln 9 = 10. Seeds 0.\n\n")
+    rows = []
+    for m, r in results.items():
+        h = r.history
+        rows.append([LABELS[m], f"{r.compile_time:.1f}", f"{r.info['forward_time']:.3f}", len(h.loss),
+                     int(h.n_simulations[-1]), f"{h.cpu_time[-1]:.1f}", f"{h.wall_time[-1]:.1f}",
+                     f"{h.loss[0]:.5f}", f"{r.loss:.5f}", r.stop_reason])
+    lines.append(_md_table(["tuner", "compile [s]", "one forward run [s CPU]", "rows", "batch runs", "CPU [s]",
+                            "wall [s]", "initial train loss", "best train loss", "stopped by"], rows))
+    lines.append("\n## At equal compute\n\nThe gains with the lowest training loss found within the CPU budget; "
+                 "held-out mean RMSE over the held-out plants; margins of the three mode loops (smallest PM, "
+                 f"largest Ms); 'meets' = PM >= {args.min_pm - PM_TOL:g} deg and Ms <= {args.max_ms + MS_TOL:g} "
+                 "(the constraint, to the tolerance of its quadratic penalty).\n\n")
+    trows = [[LABELS[r["method"]], f"{r['cpu']:g} ({r['factor']:g}x)", r["n_sim"], f"{r['train']:.5f}",
+              f"{r['held_out']:.5f}", f"{r['pm_min']:.1f}", f"{r['ms_max']:.2f}", "yes" if r["meets"] else "NO",
+              r["n_diverged"]] for r in table]
+    lines.append(_md_table(["tuner", "CPU budget [s]", "batch runs", "train loss [rad]",
+                            "held-out mean RMSE [rad]", "min PM [deg]", "max Ms [-]", "meets", "diverged"], trows))
+    if verdict:
+        g, n = verdict["best_gradient"], verdict["best_nm"]
+        lines.append(f"\nBest gradient tuner meeting the margins: {LABELS[g['method']]}, {g['held_out']:.5f} rad "
+                     f"held out at {g['cpu']:g} s. Nelder-Mead's best up to {args.nm_factor:g}x that budget: "
+                     f"{n['held_out']:.5f} rad at {n['cpu']:g} s (PM {n['pm_min']:.1f} deg, Ms {n['ms_max']:.2f}). "
+                     f"Target (gradient <= Nelder-Mead): {'met' if verdict['wins'] else 'NOT met'}.\n")
+    lines.append("\n## Held-out curves\n\nBest-so-far gains of each tuner at each CPU time (the points of "
+                 "convergence.png).\n\n")
+    crow = [[LABELS[m], f"{p['cpu']:.3g}", p["row"], f"{p['train']:.5f}", f"{p['held_out']:.5f}",
+             f"{p['pm_min']:.1f}", f"{p['ms_max']:.2f}"] for m, pts in curves.items() for p in pts]
+    lines.append(_md_table(["tuner", "CPU [s]", "history row", "train loss", "held-out mean RMSE", "min PM",
+                            "max Ms"], crow))
+    header = ["gains", "held-out mean RMSE [rad]", "std", "CVaR20 [rad]", "max [rad]", "diverged",
+              "rise 0-10 s [s]", "settling 0-10 s [s]", "overshoot 0-10 s [%]", "settling 10-20 s [s]",
               "overshoot 10-20 s [%]", "unsettled (seg 1 / 2)", "mode switches", "max abs e, last 10 % [rad]",
               f"mean RMSE, {SAMPLED_PERIOD * 1e3:g} ms ZOH [rad] (diverged)"]
     rows = []
-    train_loss = {"default gains": None}
-    train_loss.update({k: r.loss for k, r in results.items()})
-    init = next(iter(results.values())).initial_loss if results else math.nan
     for name, e in evals.items():
-        tl = init if name == "default gains" else train_loss[name]
-        rows.append([name, f"{tl:.5f}", f"{e['rmse_mean']:.5f}", f"{e['rmse_std']:.5f}", f"{e['rmse_cvar20']:.5f}",
-                     f"{e['rmse_max']:.5f}", e["n_diverged"], f"{e.get('rise_time_0', math.nan):.4g}",
-                     f"{e.get('settling_time_0', math.nan):.4g}", f"{e.get('overshoot_0', math.nan):.3g}",
-                     f"{e.get('settling_time_1', math.nan):.4g}", f"{e.get('overshoot_1', math.nan):.3g}",
+        rows.append([LABELS.get(name, name), f"{e['rmse_mean']:.5f}", f"{e['rmse_std']:.5f}",
+                     f"{e['rmse_cvar20']:.5f}", f"{e['rmse_max']:.5f}", e["n_diverged"],
+                     f"{e.get('rise_time_0', math.nan):.4g}", f"{e.get('settling_time_0', math.nan):.4g}",
+                     f"{e.get('overshoot_0', math.nan):.3g}", f"{e.get('settling_time_1', math.nan):.4g}",
+                     f"{e.get('overshoot_1', math.nan):.3g}",
                      f"{e.get('settling_time_0_unsettled', 0)} / {e.get('settling_time_1_unsettled', 0)}",
                      f"{e['switches_mean']:.1f}", f"{e['final_err_max']:.2e}",
                      f"{e.get('sampled_rmse_mean', math.nan):.5f} ({e.get('sampled_diverged', '-')})"])
-    lines.append("\n" + _md_table(header, rows))
+    lines.append("\n## Final gains of each tuner (its full budget), held out\n\n" + _md_table(header, rows))
     lines.append("\nStep metrics: MATLAB stepinfo definitions per reference segment (yinit = output at the segment "
                  "start, yfinal = the segment's reference), averaged over the held-out plants that settle; "
                  "'unsettled' counts plants outside the 2 % band at the segment's end. Mode switches: mean number "
@@ -333,17 +464,18 @@ def _write_tuning_outputs(args, dtype, ratio, t_fwd, t_vg, t_adam, results, budg
                  "training.\n")
     lines.append("\n## Tuned gains\n\n")
     lines.append(_md_table(["gains"] + GAIN_COLUMNS, [["default gains"] + _gain_cells(g0)]
-                           + [[k] + _gain_cells(r.gains) for k, r in results.items()]))
+                           + [[LABELS[k]] + _gain_cells(r.gains) for k, r in results.items()]))
     lines.append("\n## Linearised loops at the upright equilibrium (preset, B = 1e-4 m)\n\n"
                  "Mode 0 / 2: V_d -> theta1 in contact; mode 1: V_a -> theta1 in the gap (jaxsim.mode_plant); "
-                 "margins and closed-loop poles from jaxsim.loop_margins and jaxsim.closed_loop_poles (controller states included).\n\n")
+                 "margins and closed-loop poles from jaxsim.loop_margins and jaxsim.closed_loop_poles (controller "
+                 "states included).\n\n")
     mrows = []
-    for name, ms in margins.items():
-        for m in ms:
-            gm = ", ".join(f"{x:.3g}" for x in m["gain_margins"]) or "none"
-            mrows.append([name, m["mode"], f"{m['crossover']:.4g}", f"{m['phase_margin']:.4g}", gm,
-                          f"{m['sensitivity_peak']:.3g}", f"{m['max_real_pole']:.4g}",
-                          "yes" if m["stable"] else "NO"])
+    for name, ms in lin.items():
+        for mm in ms:
+            gm = ", ".join(f"{x:.3g}" for x in mm["gain_margins"]) or "none"
+            mrows.append([LABELS.get(name, name), mm["mode"], f"{mm['crossover']:.4g}", f"{mm['phase_margin']:.4g}",
+                          gm, f"{mm['sensitivity_peak']:.3g}", f"{mm['max_real_pole']:.4g}",
+                          "yes" if mm["stable"] else "NO"])
     lines.append(_md_table(["gains", "mode", "crossover [rad/s]", "phase margin [deg]", "gain margins [-]",
                             "Ms [-]", "max Re(pole) [1/s]", "stable"], mrows))
     _write(os.path.join(args.out, "comparison.md"), "".join(lines))
@@ -352,66 +484,55 @@ def _write_tuning_outputs(args, dtype, ratio, t_fwd, t_vg, t_adam, results, budg
         for name, g in [("default", g0)] + [(k, r.gains) for k, r in results.items()]:
             f.write(f"{name}," + ",".join(_gain_cells(g)) + f",{float(g.N):g}\n")
     print(f"wrote {os.path.join(args.out, 'gains.csv')}")
-    for name, r in results.items():
-        h = r.history
-        print(f"  {name}: train loss {h.loss[0]:.5f} -> {r.loss:.5f} rad")
-    for name, e in evals.items():
-        print(f"  held-out {name}: mean RMSE {e['rmse_mean']:.5f} rad, max {e['rmse_max']:.5f}, "
-              f"diverged {e['n_diverged']}")
+    with open(os.path.join(args.out, "curves.csv"), "w") as f:
+        f.write("method,cpu_s,row,train_loss,held_out_rmse,min_pm_deg,max_ms\n")
+        for m, pts in curves.items():
+            for p in pts:
+                f.write(f"{m},{p['cpu']:.6g},{p['row']},{p['train']:.8g},{p['held_out']:.8g},"
+                        f"{p['pm_min']:.6g},{p['ms_max']:.6g}\n")
+    print(f"wrote {os.path.join(args.out, 'curves.csv')}")
+    for row in trows:
+        print("  " + " | ".join(str(c) for c in row))
 
 
-def _plot_convergence(args, ratio, results, evals, test, g0):
+def _plot_convergence(args, results, curves, budgets):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.6))
     ax = axes[0]
-    for name, r in results.items():
-        h = r.history
-        cost = np.arange(len(h.loss)) * (ratio if name == "adam" else 1.0)
-        best = np.minimum.accumulate(np.where(np.isfinite(h.loss), h.loss, np.inf))
-        label = f"Adam ({args.gradient} mode; 1 step = {ratio:.1f} runs)" if name == "adam" else name
-        # Nelder-Mead is deterministic: the short budget is the start of the long run, so it
-        # is drawn on top, thicker.
-        ax.plot(cost, best, label=label, lw=3.5 if "same count" in name else 1.5,
-                zorder=3 if "same count" in name else 2, alpha=0.8)
-    ax.set_xlabel("cost [forward simulations of the training batch]")
-    ax.set_ylabel(f"best training loss so far [rad] ({args.risk} RMSE)")
-    ax.set_title("convergence")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-
-    ax = axes[1]
-    h = results["adam"].history
-    for i, n in enumerate(("kp", "ki", "kd")):
-        for j in range(3):
-            ax.plot(np.asarray(getattr(h.gains, n))[:, j] / float(getattr(g0, n)[j]), label=f"{n}{j}",
-                    ls=["-", "--", ":"][j], color=f"C{i}")
-    ax.set_yscale("log")
-    ax.set_xlabel("Adam step")
-    ax.set_ylabel("gain / default gain")
-    ax.set_title("Adam: gains")
-    ax.legend(fontsize=7, ncol=3)
-    ax.grid(alpha=0.3, which="both")
-
-    ax = axes[2]
-    b = np.asarray(test.B) * 1e3
-    order = np.argsort(b)
-    for name, e in evals.items():
-        ax.plot(b[order], e["rmse"][order], marker=".", lw=0.8, label=name)
+    for i, (m, pts) in enumerate(curves.items()):
+        c = np.asarray([p["cpu"] for p in pts])
+        v = np.asarray([p["held_out"] for p in pts])
+        ok = np.asarray([p["meets"] for p in pts])
+        ax.plot(c, v, color=f"C{i}", lw=1.8 if m in GRADIENT_METHODS else 1.2,
+                ls="-" if m in GRADIENT_METHODS else "--", label=LABELS[m])
+        ax.plot(c[ok], v[ok], "o", color=f"C{i}", ms=4)
+        ax.plot(c[~ok], v[~ok], "o", mfc="none", color=f"C{i}", ms=6)
+    ax.axvline(args.budget, color="k", lw=0.8, ls=":")
+    ax.axvline(args.budget * args.nm_factor, color="k", lw=0.8, ls=":")
     ax.set_xscale("log")
-    ax.set_xticks([0.03, 0.05, 0.1, 0.2, 0.4])
-    ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.xaxis.set_minor_formatter(plt.NullFormatter())
-    ax.set_xlabel("backlash B [mm] (held-out plants)")
-    ax.set_ylabel("RMSE [rad]")
-    ax.set_title("held-out RMSE per plant")
-    ax.legend(fontsize=7, loc="center right")
+    ax.set_xlabel("process CPU time after compiling [s]")
+    ax.set_ylabel("held-out mean RMSE [rad]")
+    ax.set_title(f"held-out loss of the best gains so far (filled: PM >= {args.min_pm:g} deg, Ms <= {args.max_ms:g})",
+                 fontsize=9)
+    ax.legend(fontsize=7)
     ax.grid(alpha=0.3, which="both")
-    fig.suptitle(f"Gain tuning, {args.t_final:g} s paper reference, RK4 dt = {args.dt:g} s, "
-                 f"{'float32' if args.float32 else 'float64'}", fontsize=10)
+    ax = axes[1]
+    for i, (m, r) in enumerate(results.items()):
+        h = r.history
+        best = np.minimum.accumulate(np.where(np.isfinite(h.loss), h.loss, np.inf))
+        ax.plot(np.maximum(h.cpu_time, 1e-2), best, color=f"C{i}", ls="-" if m in GRADIENT_METHODS else "--",
+                label=LABELS[m])
+    ax.set_xscale("log")
+    ax.set_xlabel("process CPU time after compiling [s]")
+    ax.set_ylabel("best training loss so far [rad] (mean RMSE + margin penalty)")
+    ax.set_title("training", fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    fig.suptitle(f"Gain tuning, {args.n_train} training / {args.n_test} held-out plants, {args.t_final:g} s paper "
+                 f"reference, RK4 dt = {args.dt:g} s, {'float32' if args.float32 else 'float64'}", fontsize=10)
     fig.tight_layout()
     path = os.path.join(args.out, "convergence.png")
     fig.savefig(path, dpi=100)
@@ -471,12 +592,14 @@ def gradient_study(args) -> dict:
     t_start = time.perf_counter()
     tf = args.t_final
     dt = args.dt
+    # case -> (plant, anti-windup scheme)
     cases = {
-        "preset (24 V limits, anti-windup clamp active)": Params.default(),
-        "unlimited drive voltage (no clamp; contact switches only)": Params.default(V_max_d=math.inf),
+        "preset (24 V limits, anti-windup clamp active)": (Params.default(), "clamp"),
+        "preset (24 V limits, back-calculation anti-windup, Tt = 0.63 s)": (Params.default(), "back_calculation"),
+        "unlimited drive voltage (no clamp; contact switches only)": (Params.default(V_max_d=math.inf), "clamp"),
     }
     if args.quick:
-        cases = dict(list(cases.items())[:1])
+        cases = dict(list(cases.items())[:2])
     g0 = Gains.default()
     dtype = g0.kp.dtype
     ref = paper_reference(dtype=dtype)
@@ -500,18 +623,20 @@ def gradient_study(args) -> dict:
               "Error = ||g - g_truth|| / ||g_truth|| over the nine gains; cos = cosine similarity.\n"]
     csv = ["case,gradient,T," + ",".join(gmap.names) + ",rel_error,cosine"]
     summary = {}
-    for case, params in cases.items():
+    for case, (params, anti_windup) in cases.items():
         print(f"gradient study: {case}", flush=True)
 
         def jax_loss(T):
-            return make_loss(params, ref, gain_map=gmap, t_final=tf, dt=dt, checkpoint=True, mode_temperature=T)
+            return make_loss(params, ref, gain_map=gmap, t_final=tf, dt=dt, checkpoint=True, mode_temperature=T,
+                             anti_windup=anti_windup)
 
         def batch_loss_fn(T):
             @jax.jit
             def f(thetas):
                 g = jax.vmap(gmap.to_gains)(thetas)
                 g = Gains(kp=g.kp, ki=g.ki, kd=g.kd, N=g0.N)
-                return per_plant_loss(simulate(params, g, ref, t_final=tf, dt=dt, mode_temperature=T)).rmse
+                return per_plant_loss(simulate(params, g, ref, t_final=tf, dt=dt, mode_temperature=T,
+                                               anti_windup=anti_windup), horizon=tf).rmse
 
             return lambda th: f(jnp.asarray(th, dtype))
 
@@ -519,7 +644,8 @@ def gradient_study(args) -> dict:
         t0 = time.perf_counter()
 
         def ref_loss(theta):
-            r = simulate_scipy(params, gmap.to_gains(jnp.asarray(theta, dtype)), ref, t_final=tf)
+            r = simulate_scipy(params, gmap.to_gains(jnp.asarray(theta, dtype)), ref, t_final=tf,
+                               anti_windup=anti_windup)
             return float(np.sqrt(np.mean((r.x[:, 0] - r.ref) ** 2)))
 
         truth_by_h = []
@@ -559,7 +685,7 @@ def gradient_study(args) -> dict:
         def add(label, T, g):
             e, c = err(g)
             table.append([label] + [f"{x:.4g}" for x in g] + [f"{e:.3g}", f"{c:.4f}"])
-            csv.append(f"{case},{label},{'' if T is None else T}," + ",".join(f"{x:.6g}" for x in g) + f",{e:.4g},{c:.6f}")
+            csv.append(f"\"{case}\",{label},{'' if T is None else T}," + ",".join(f"{x:.6g}" for x in g) + f",{e:.4g},{c:.6f}")
             return e
 
         add("truth (reference FD)", None, truth)
@@ -577,9 +703,18 @@ def gradient_study(args) -> dict:
         report.append("\nStep-size scan of the simulator's hard loss (central differences, d loss / d theta):\n\n")
         report.append(_md_table(["h"] + list(gmap.names), [[f"{h:.0e}"] + [f"{x:.4g}" for x in rows[None][:, j]]
                                                            for j, h in enumerate(steps)]))
-        summary[case] = dict(hard=e_hard, plateau=e_plateau, small_h=e_small, smoothed=e_smooth)
+        summary[case] = dict(hard=e_hard, plateau=e_plateau, small_h=e_small, smoothed=e_smooth,
+                             cosine=err(grads[None])[1], loss_ref=ref_value, loss_sim=loss_values[None],
+                             h_change=float(np.max(h_change * np.abs(truth)) / np.max(np.abs(truth))))
         print(f"  errors vs truth: hard {e_hard:.3g}, FD plateau {e_plateau:.3g}, "
               + ", ".join(f"T={T:g}: {e:.3g}" for T, e in e_smooth.items()), flush=True)
+    # The summary goes first: the error of each case's hard-switch gradient.
+    head = ["\n## Summary\n\n", _md_table(
+        ["case", "loss, reference [rad]", "loss, simulator [rad]", "error of jax.grad vs truth", "cos",
+         "within 1 %", "truth's own step change (of its largest entry)"],
+        [[case, f"{v['loss_ref']:.6f}", f"{v['loss_sim']:.6f}", f"{100 * v['hard']:.2f} %", f"{v['cosine']:.5f}",
+          "yes" if v["hard"] <= 0.01 else "no", f"{v['h_change']:.1e}"] for case, v in summary.items()])]
+    report[2:2] = head
     _write(os.path.join(args.out, "gradients.md"), "".join(report))
     _write(os.path.join(args.out, "gradients.csv"), "\n".join(csv) + "\n")
     print(f"gradient study done in {time.perf_counter() - t_start:.0f} s")
@@ -669,10 +804,79 @@ def memory_study(args) -> list:
     return out
 
 
+# --------------------------------------------------------------------------------------
+# Part 4: determinism across threading
+# --------------------------------------------------------------------------------------
+
+THREADINGS = {
+    "default (one JAX device per core, XLA's threads)": ({}, None),
+    "single thread (taskset -c 0, --xla_cpu_multi_thread_eigen=false, one device)":
+        ({"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false",
+          "JAXSIM_CPU_DEVICES": "1"}, ["taskset", "-c", "0"]),
+}
+
+
+def determinism_child(cfg: dict) -> dict:
+    """The tuner of the determinism check, a fixed number of iterations, in this process."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from jaxsim import Gains, Params, paper_reference
+
+    ns = argparse.Namespace(**cfg)
+    base = Params.default()
+    train = dataclasses.replace(base, B=backlash_sample(ns.n_train, TRAIN_SEED, base.m.dtype))
+    sim = dict(t_final=ns.t_final, dt=ns.dt, checkpoint=True)
+    margin = dict(margin_weight=ns.margin_weight, min_phase_margin=ns.min_pm, max_sensitivity=ns.max_ms)
+    r = run_method(ns.det_method, train, Gains.default(), paper_reference(), budget=None, args=ns, sim=sim,
+                   margin=margin, steps=ns.det_steps)
+    g = r.gains
+    return dict(gains=[float(x) for n in ("kp", "ki", "kd") for x in np.asarray(getattr(g, n))], loss=r.loss,
+                devices=len(jax.devices()), rows=len(r.history.loss))
+
+
+def determinism_study(args) -> dict:
+    cfg = dict(n_train=args.n_train, t_final=args.t_final, dt=args.dt, margin_weight=args.margin_weight,
+               min_pm=args.min_pm, max_ms=args.max_ms, mask=args.mask, lr=args.lr, det_method=args.det_method,
+               det_steps=args.det_steps)
+    out = {}
+    for label, (env, prefix) in THREADINGS.items():
+        e = dict(os.environ)
+        e.pop("XLA_FLAGS", None)
+        e.update(env)
+        cmd = (prefix or []) + [sys.executable, os.path.abspath(__file__), "--determinism-child", json.dumps(cfg)]
+        t0 = time.perf_counter()
+        res = subprocess.run(cmd, capture_output=True, text=True, env=e)
+        if res.returncode != 0:
+            print(res.stderr[-3000:])
+            raise RuntimeError(f"determinism study: {label} failed")
+        out[label] = json.loads(res.stdout.strip().splitlines()[-1])
+        out[label]["wall"] = time.perf_counter() - t0
+        print(f"  {label}: loss {out[label]['loss']:.8f}, {out[label]['devices']} device(s), "
+              f"{out[label]['wall']:.0f} s", flush=True)
+    (a, b) = out.values()
+    ga, gb = np.asarray(a["gains"]), np.asarray(b["gains"])
+    rel = float(np.max(np.abs(ga - gb) / np.abs(ga)))
+    same3 = all(f"{x:.3g}" == f"{y:.3g}" for x, y in zip(ga, gb))
+    rows = [[label] + [f"{x:.6g}" for x in r["gains"]] + [f"{r['loss']:.8f}", r["devices"]]
+            for label, r in out.items()]
+    text = (f"# Determinism of the tuned gains across threading\n\n{LABELS[args.det_method]}, {args.det_steps} "
+            f"iterations (fixed, not a time budget), {args.n_train} training plants, {args.t_final:g} s, "
+            f"dt = {args.dt:g} s, float64, margin constraint as the tuning study; one fresh process each.\n\n"
+            + _md_table(["threading"] + GAIN_COLUMNS + ["train loss", "devices"], rows)
+            + f"\nLargest relative difference of a gain: {rel:.2e}; identical to 3 significant digits: "
+            f"{'yes' if same3 else 'NO'}; bit-identical: {'yes' if np.array_equal(ga, gb) else 'no'}.\n")
+    _write(os.path.join(args.out, "determinism.md"), text)
+    return dict(runs=out, rel=rel, same3=same3)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["--memory-child"]:  # one measurement of the memory study, in its own process
         print(json.dumps(memory_child(json.loads(argv[1]))))
+        return 0
+    if argv[:1] == ["--determinism-child"]:
+        print(json.dumps(determinism_child(json.loads(argv[1]))))
         return 0
     parser = argparse.ArgumentParser(prog="tune_gains.py", description=__doc__.split("\n\n")[0])
     add_arguments(parser)
