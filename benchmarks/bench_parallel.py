@@ -151,7 +151,8 @@ def main(argv=None) -> dict:
         if "steps_per_s" in r:
             r["vs_numba_1thread"] = r["steps_per_s"] / numba1
             r["vs_numba_prange"] = r["steps_per_s"] / numbap
-        if final is not None and r.get("batch") == default["batch"] and r.get("dtype") == "float64":
+        if (final is not None and r.get("batch") == default["batch"] and r.get("dtype") == "float64"
+                and r.get("steps") == default["steps"]):
             # The same runs whatever the devices and blocks: bit for bit.
             r["same_bits_as_default"] = final == ref_final
     scaling = [r for r in rows if r["config"] == "scaling"]

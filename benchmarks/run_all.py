@@ -113,13 +113,9 @@ def summarize(out: Path) -> str:
                          f"{min(c):.2f}-{max(c):.2f} s", max(c) < 5 and flat < 2,
                          f"largest max/min within a sweep {flat:.2f} (1-100 s at batch 64; batch 1-8192 at 20 s)"))
     lines = ["# Benchmark summary: the performance targets", "",
-             "At batch 4096, float64, dt = 1 ms, on the machine below; every number from the results files in "
-             "this folder."]
+             "At batch 4096 (unless stated), float64, dt = 1 ms; every number from the results files in this "
+             "folder."]
     lines.append("")
-    machine = next((d["machine"] for d in data.values() if d), None)
-    if machine:
-        lines += [f"Machine: {machine['cpu_model']}, {machine['cores']} cores, {machine['clock_ghz']:.2f} GHz, "
-                  f"{machine['memory_gib']:.0f} GiB, JAX {machine['jax']}; SIMD {', '.join(machine['simd_flags'])}.", ""]
     lines += ["| target | wanted | measured | met | how |", "|---|---|---|---|---|"]
     for name, want, got, ok, how in rows:
         lines.append(f"| {name} | {want} | {got} | {'yes' if ok else 'no'} | {how} |")
@@ -136,9 +132,11 @@ def summarize(out: Path) -> str:
             g = r64["hand_flops_per_step"] * d["steps_per_s"] / 1e9
             lines.append(f"The default path on every core (bench_parallel): {d['steps_per_s'] / 1e6:.1f} M steps/s = "
                          f"{g:.2f} GFLOP/s = {100 * g / r64['peak_gflops']:.2f}% of peak.")
-    loads = {n: d["machine"].get("load_average_1_5_15") for n, d in data.items() if d}
-    lines += ["", "Load average (1/5/15 min) at the end of each script: "
-              + ", ".join(f"{k} {v}" for k, v in loads.items()) + "."]
+    lines += ["", "Each script's run (ratios are only ever taken within one run; runs made at other "
+                  "times may be on another machine):", ""]
+    lines += [f"- {n}: {d['machine'].get('timestamp', '?')}, {d['machine'].get('cpu_model', '?')}, "
+              f"{d['machine'].get('clock_ghz', float('nan')):.2f} GHz, load average (1/5/15 min) at the end "
+              f"{d['machine'].get('load_average_1_5_15')}" for n, d in data.items() if d]
     changes = sorted({f for d in data.values() if d for f in d["machine"].get("jaxsim_uncommitted_changes", [])})
     commits = sorted({d["machine"].get("git_commit") for d in data.values() if d} - {None})
     lines += ["", f"Commit(s): {', '.join(commits)}" + (f"; uncommitted changes under jaxsim/: {', '.join(changes)}"
