@@ -26,6 +26,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+from conftest import CLI_WITH_SIGINT  # noqa: E402
+
 import jaxsim  # noqa: E402
 from jaxsim import cli  # noqa: E402
 from jaxsim import _tuning  # noqa: E402
@@ -350,7 +352,7 @@ def test_cli_debug_shows_the_traceback():
 def test_cli_ctrl_c_is_one_line_and_exit_130(tmp_path):
     """A real SIGINT while `jaxsim simulate` compiles: one line, status 130."""
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
-    proc = subprocess.Popen([sys.executable, "-m", "jaxsim.cli", "simulate", "--no-plot", "--out", str(tmp_path)],
+    proc = subprocess.Popen([*CLI_WITH_SIGINT, "simulate", "--no-plot", "--out", str(tmp_path)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         first = proc.stdout.readline()  # printed just before the first compile

@@ -20,13 +20,14 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import CLI_WITH_SIGINT
 
 import jaxsim
 from jaxsim import _params, _sweep_run, _sweep_store, cli
@@ -516,7 +517,7 @@ def test_lock_between_processes_and_a_real_sigint(tmp_path, monkeypatch):
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu",
                PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("XLA_FLAGS", None)
-    proc = subprocess.Popen([sys.executable, "-m", "jaxsim.cli", "sweep", config, "--out", str(out),
+    proc = subprocess.Popen([*CLI_WITH_SIGINT, "sweep", config, "--out", str(out),
                              "--chunk-size", "16", "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
