@@ -1,4 +1,4 @@
-"""Study: where does each backlash-compensation scheme pay? (issue 11, part 5)
+"""Study: where does each backlash-compensation scheme pay?
 
 Maps of the three compensation schemes of ``jaxsim.CONTROLLERS`` against the drive-only
 baseline, every cell a small Monte Carlo on common random numbers:
