@@ -296,3 +296,35 @@ def test_cpu_time_budget_stops_the_tuner():
     # The budget is checked before each evaluation: every row but the last started before it ran out.
     assert np.all(h.cpu_time[:-1] < 0.5)
     np.testing.assert_allclose(h.cost, h.cpu_time / out.info["forward_time"])
+
+
+# --- gradients through the saturation -----------------------------------------------------------
+
+@pytest.mark.slow
+def test_back_calculation_gradient_through_the_saturation_matches_the_event_located_reference():
+    """With the preset's ±24 V drive limit saturating on both steps of a 4 s staircase, the
+    back-calculation anti-windup's jax.grad of the RMSE over the three mode-0 gains (the
+    contact loop whose gradients the clamp gets most wrong) is within 1 % of central
+    differences of the event-located scipy integrator: measured 0.57 %, where the clamp's
+    is 8.9 % off
+    (docs/tuning.md has the 20 s case, all nine gains)."""
+    from jaxsim.scipy_sim import simulate_scipy
+
+    ref = jaxsim.paper_reference(1.0, 2.0)
+    tf = 4.0
+    gmap = tuning.make_gain_map(G, "mode0", "log")
+    h = 3e-3
+
+    def relative_error(anti_windup):
+        loss = tuning.make_loss(P, ref, gain_map=gmap, t_final=tf, anti_windup=anti_windup)
+        g = np.asarray(jax.grad(lambda th: loss(th)[0])(jnp.zeros(gmap.size)))
+
+        def ref_loss(theta):
+            r = simulate_scipy(P, gmap.to_gains(jnp.asarray(theta)), ref, t_final=tf, anti_windup=anti_windup)
+            return np.sqrt(np.mean((r.x[:, 0] - r.ref) ** 2))
+
+        truth = np.array([(ref_loss(h * e) - ref_loss(-h * e)) / (2 * h) for e in np.eye(gmap.size)])
+        return np.linalg.norm(g - truth) / np.linalg.norm(truth)
+
+    assert relative_error("back_calculation") < 0.01
+    assert relative_error("clamp") > 0.05  # the same check sees the clamp's switching error
