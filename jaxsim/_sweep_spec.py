@@ -563,6 +563,16 @@ def _expand(fields: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(out)
 
 
+def _check_number_table(table: str, values: Mapping[str, Any], fields: Sequence[str], units: Mapping[str, str],
+                        what: str) -> None:
+    """Every key of the TOML table ``[table]`` one of ``fields``, every value a number."""
+    for k, v in values.items():
+        if k not in fields:
+            raise ValueError(f"[{table}]: unknown {what} {k!r}{_suggest(k, fields)}; fields: {', '.join(fields)}")
+        if not _is_number(v):
+            raise ValueError(f"[{table}] {k} must be a number [{units[k]}], got {_describe(v)}")
+
+
 def base_values(spec: Sweep) -> dict[str, float]:
     """Base value of every atomic field (Params preset + overrides, Gains default + overrides).
 
@@ -576,18 +586,8 @@ def base_values(spec: Sweep) -> dict[str, float]:
                          f"{_describe(spec.base_gains)}")
     if not isinstance(spec.sensor, Mapping):
         raise ValueError(f"[sensor] must be a table of sensor fields, got {_describe(spec.sensor)}")
-    for k, v in spec.sensor.items():
-        if k not in SCENARIO_FIELDS[1:]:
-            raise ValueError(f"[sensor]: unknown sensor field {k!r}{_suggest(k, SCENARIO_FIELDS[1:])}; "
-                             f"fields: {', '.join(SCENARIO_FIELDS[1:])}")
-        if not _is_number(v):
-            raise ValueError(f"[sensor] {k} must be a number [{_SCENARIO_UNITS[k]}], got {_describe(v)}")
-    for k, v in spec.base.items():
-        if k not in PARAM_FIELDS:
-            raise ValueError(f"[base]: unknown Params field {k!r}{_suggest(k, PARAM_FIELDS)}; "
-                             f"fields: {', '.join(PARAM_FIELDS)}")
-        if not _is_number(v):
-            raise ValueError(f"[base] {k} must be a number [{PARAM_UNITS[k]}], got {_describe(v)}")
+    _check_number_table("sensor", spec.sensor, SCENARIO_FIELDS[1:], _SCENARIO_UNITS, "sensor field")
+    _check_number_table("base", spec.base, PARAM_FIELDS, PARAM_UNITS, "Params field")
     for k, v in spec.base_gains.items():
         if k not in _GAIN_UNITS:
             raise ValueError(f"[gains]: unknown gain field {k!r}{_suggest(k, tuple(_GAIN_UNITS))}; "
