@@ -31,7 +31,6 @@ import sys
 import time
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
 FULL = dict(batch=1024, t_final=20.0, repeats=3, rss_batch=4096, sweep_n=1024, scipy_runs=2)
 SMOKE = dict(batch=16, t_final=0.05, repeats=1, rss_batch=32, sweep_n=16, scipy_runs=1)
 
@@ -195,7 +194,6 @@ def main(argv=None) -> dict:
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--child"]:
-        sys.path.insert(0, str(HERE))
         print("@@" + json.dumps(child(sys.argv[2], globals()[sys.argv[3]])))
     else:
         main()
