@@ -19,18 +19,26 @@ The script also reads the structure of the compiled step loop: the number of sep
 kernels (XLA fusions) in the body of the innermost ``while`` loop, each of which streams
 its (8, batch) operands through memory once per step.
 
+And the price of the gravity term's sine: ``jnp.sin`` (a scalar libm call per element on
+a CPU) against ``jaxsim._trig.sin`` (range reduction and polynomial, vectorised), per
+element in a loop over 2048 lanes and in the whole simulation, the plant built with one
+and then the other, in this run.
+
     python benchmarks/bench_roofline.py            # full sizes (a minute)
     python benchmarks/bench_roofline.py --smoke
 """
 
 from __future__ import annotations
 
+import contextlib
 import re
+import types
 
 import _common as C  # noqa: I001
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxsim import controller_output
 from jaxsim import INTEGRATORS
@@ -39,8 +47,8 @@ rk4_step = INTEGRATORS["rk4"]
 from jaxsim import Gains
 from jaxsim import plant_rhs
 
-FULL = dict(batch=4096, t_final=C.T_FINAL, repeats=3, dtypes=["float64", "float32"])
-SMOKE = dict(batch=4, t_final=0.02, repeats=1, dtypes=["float64"])
+FULL = dict(batch=4096, t_final=C.T_FINAL, repeats=3, dtypes=["float64", "float32"], sin_steps=2000)
+SMOKE = dict(batch=4, t_final=0.02, repeats=1, dtypes=["float64"], sin_steps=2)
 
 # Flops of one closed-loop field evaluation that depend on the state, as the batched code
 # computes them (all three PIDs and both contact torques, then selected).
@@ -97,6 +105,34 @@ def loop_kernels(compiled_text: str) -> int:
     return best
 
 
+def sin_cost(dtype: str, lanes: int = 2048, steps: int = 2000, repeats: int = 5) -> list[dict]:
+    """ns per element of each sine inside a loop (x += 1e-9 f(x), so nothing is hoisted)."""
+    from jaxsim import _trig
+
+    x0 = jnp.asarray(np.random.default_rng(0).uniform(-0.5, 0.5, lanes), C.DTYPES[dtype])
+    rows = []
+    for name, fn in (("add only", lambda c: c), ("jnp.sin", jnp.sin), ("jaxsim._trig.sin", _trig.sin)):
+        run = jax.jit(lambda x, fn=fn: jax.lax.scan(lambda c, _: (c + 1e-9 * fn(c), None), x, None, length=steps)[0])
+        t = C.time_call(lambda: run(x0), repeats)
+        rows.append({"dtype": dtype, "function": name, "ns_per_element": 1e9 * t["min_s"] / (lanes * steps)})
+    return rows
+
+
+@contextlib.contextmanager
+def libm_sine():
+    """The plant with jnp.sin / jnp.cos instead of jaxsim._trig's (for the comparison only)."""
+    from jaxsim import _plant
+
+    saved = _plant._trig
+    _plant._trig = types.SimpleNamespace(sin=jnp.sin, cos=jnp.cos)
+    jax.clear_caches()  # the jitted simulator must be traced again with the other sine
+    try:
+        yield
+    finally:
+        _plant._trig = saved
+        jax.clear_caches()
+
+
 def main(argv=None) -> dict:
     args = C.base_parser(__doc__.split("\n\n")[0]).parse_args(argv)
     cfg = SMOKE if args.smoke else FULL
@@ -125,6 +161,19 @@ def main(argv=None) -> dict:
         C.say(f"{dtype}: {sps / 1e6:.2f} M steps/s x {STEP_FLOPS} flop = {achieved:.2f} GFLOP/s, "
               f"{100 * achieved / peak['gflops']:.2f}% of {peak['gflops']:.1f} GFLOP/s ({peak['formula']}); "
               f"XLA counts {cost['flops']:.0f} ops/step; {kernels} kernels per step")
+    sines = [row for dtype in cfg["dtypes"] for row in sin_cost(dtype, steps=cfg["sin_steps"], repeats=repeats)]
+    params, gains = C.default_scenario(batch, "float64")
+    with libm_sine():
+        libm = C.compile_and_time(C.forward_fn(t_final=cfg["t_final"]), params, gains, repeats=repeats)
+    vectorised = C.compile_and_time(C.forward_fn(t_final=cfg["t_final"]), params, gains, repeats=repeats)
+    simulation = [{"sine": "jnp.sin (libm)", "run_s": libm["min_s"], "steps_per_s": batch * n_steps / libm["min_s"]},
+                  {"sine": "jaxsim._trig.sin", "run_s": vectorised["min_s"],
+                   "steps_per_s": batch * n_steps / vectorised["min_s"]}]
+    speedup = libm["min_s"] / vectorised["min_s"]
+    for r in sines:
+        C.say(f"{r['dtype']} {r['function']}: {r['ns_per_element']:.2f} ns per element")
+    C.say(f"whole simulation, batch {batch}, float64: libm sine {libm['min_s']:.3f} s, vectorised "
+          f"{vectorised['min_s']:.3f} s ({speedup:.2f}x)")
     peak_scalar = C.peak_flops("float64", simd_bits=64)
     one_core_scalar = peak_scalar["gflops"] / peak_scalar["cores"]
     md = ("Hand count per closed-loop field evaluation (state-dependent flops, all branches):\n\n"
@@ -135,11 +184,15 @@ def main(argv=None) -> dict:
                               "kernels_per_step", "achieved_gflops", "peak_gflops", "fraction_of_peak",
                               "peak_gflops_256bit", "fraction_of_256bit_peak"])
           + f"\nPeak: {rows[0]['peak_formula']} (float64); FMA units per core assumed "
-            f"{C.FMA_UNITS} (not visible inside the KVM guest). One scalar core: {one_core_scalar:.1f} GFLOP/s.\n")
+            f"{C.FMA_UNITS} (not visible inside the KVM guest). One scalar core: {one_core_scalar:.1f} GFLOP/s.\n"
+          + "\nThe gravity term's sine, per element in a loop over 2048 lanes:\n\n" + C.md_table(sines)
+          + f"\nThe whole simulation (batch {batch}, float64, this run), the plant built with each sine "
+            f"({speedup:.2f}x):\n\n" + C.md_table(simulation))
     payload = {"config": cfg, "smoke": args.smoke, "load_average_start": load_start, "hand_count": HAND_COUNT,
                "field_flops": FIELD_FLOPS, "step_flops": STEP_FLOPS, "scalar_step_flops": SCALAR_STEP_FLOPS,
                "rows": rows, "peak_float64": C.peak_flops("float64"), "peak_float32": C.peak_flops("float32"),
-               "scalar_core_gflops": one_core_scalar}
+               "scalar_core_gflops": one_core_scalar, "sine_per_element": sines, "sine_in_simulation": simulation,
+               "vectorised_sine_speedup": speedup}
     C.write_results("bench_roofline", payload, args.out, md)
     return payload
 

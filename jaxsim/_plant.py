@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from . import _trig
 from ._modes import mesh_deflections, mode_from_deflection, select_mode
 
 CONTACT_LAWS = ("linear", "no_pull")
@@ -87,7 +88,9 @@ def plant_rhs(x, u, p, params, *, contact_law: str = "linear", anti_drive_connec
     # the plain quotient rounds differently as a parameter is shared or batched (and as a
     # batch is sharded over devices); the explicit reciprocal rounds the same everywhere.
     inertia = params.m * params.l**2 + params.J_B + params.J_s
-    gravity = params.m * params.g * params.l * jnp.sin(theta1)
+    # sin from jaxsim._trig: vectorised by XLA on a CPU, where jnp.sin is a scalar libm call
+    # per element (a third of an RK4 step; measured in the module's docstring).
+    gravity = params.m * params.g * params.l * _trig.sin(theta1)
     torque1 = gravity - tau2 + params.K2a * i_a  # erratum 1: -tau2
     torque_p = params.K2d * i_d + tau2 * (1.0 / n)  # erratum 1: +tau2/n
     if disturbance is not None:
@@ -127,7 +130,7 @@ def energy(params, x):
     return (
         0.5 * inertia * omega1**2
         + 0.5 * params.J_p * omega_p**2
-        + params.m * params.g * params.l * jnp.cos(theta1)
+        + params.m * params.g * params.l * _trig.cos(theta1)
         + 0.5 * (kbar / n) * deflection**2
         + 0.5 * params.L_d * i_d**2
         + 0.5 * params.L_a * i_a**2
