@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-FULL = dict(batch=4096, t_final=20.0, repeats=3, numba_runs=16, numba_prange_runs=256,
+FULL = dict(batch=4096, t_final=20.0, repeats=5, numba_runs=16, numba_prange_runs=256,
             scaling=[1024, 4096, 16384, 65536], scaling_t_final=5.0, blocks=[256, 512, 1024, 2048, 4096],
             block_batch=8192, block_t_final=5.0)
 SMOKE = dict(batch=32, t_final=0.02, repeats=1, numba_runs=2, numba_prange_runs=4, scaling=[32, 64],
