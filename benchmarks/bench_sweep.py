@@ -14,6 +14,10 @@ Each configuration runs in its own process, so its peak RSS (``ru_maxrss``) is i
 * 4096 samples at 512 MiB on two host CPU devices (``jax_num_cpu_devices = 2``): each
   chunk is split over both cores.
 
+And the whole study as a user runs it: ``jaxsim sweep studies/configs/monte_carlo.toml``
+(both controllers, 2 x 4096 runs), wall time of the process from start to exit (imports,
+both compiles, the results written), with ``--cpu-devices 2`` and ``--cpu-devices 1``.
+
 Compile time is reported apart from run time: the first chunk includes the compile, so
 compile ~= first chunk - median of the other chunks, and the steady rate is measured
 over the chunks after the first.
@@ -104,13 +108,39 @@ def main() -> None:
         row = json.loads(next(l for l in proc.stdout.splitlines() if l.startswith("RESULT "))[7:])
         say("  " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()))
         rows.append(row)
+    study = study_rows(args.smoke)
     cols = ["samples", "budget_mib", "devices", "chunk_size", "chunks", "steps", "wall_s", "compile_s",
             "samples_per_s_steady", "samples_per_s_overall", "peak_rss_mib", "estimated_chunk_mib", "failed"]
     md = ("Monte Carlo sweep (+-20 % on every physical parameter), switched controller, paper reference, "
           f"{t_final:g} s at dt = 1 ms (RK4), float64, metrics on every step, chunks written to disk.\n\n"
-          + md_table(rows, cols) + "\n")
-    path = write_results("bench_sweep" + ("_smoke" if args.smoke else ""), {"rows": rows}, args.out, markdown=md)
+          + md_table(rows, cols) + "\n"
+          + "\nThe whole study, `jaxsim sweep studies/configs/monte_carlo.toml --out DIR --cpu-devices D` "
+          "(both controllers), wall time of the process:\n\n" + md_table(study) + "\n")
+    path = write_results("bench_sweep" + ("_smoke" if args.smoke else ""), {"rows": rows, "study": study}, args.out,
+                         markdown=md)
     say(f"wrote {path}")
+
+
+def study_rows(smoke: bool) -> list[dict]:
+    """Wall time of whole ``jaxsim sweep`` processes of the Monte Carlo study (smoke: 32 runs of 0.2 s)."""
+    config = ROOT / "studies" / "configs" / "monte_carlo.toml"
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if smoke:
+            text = config.read_text().replace("n = 4096", "n = 32").replace("t_final = 20.0", "t_final = 0.2")
+            config = Path(tmp) / "monte_carlo_smoke.toml"
+            config.write_text(text)
+        for devices in (2, 1):
+            out = Path(tmp) / f"out{devices}"
+            say(f"bench_sweep: jaxsim sweep {config.name} --cpu-devices {devices} ...")
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "jaxsim", "sweep", str(config), "--out", str(out),
+                            "--cpu-devices", str(devices)], capture_output=True, text=True, check=True)
+            wall = time.perf_counter() - t0
+            n = json.loads((out / "sweep.json").read_text()).get("n_samples")
+            rows.append({"study": config.name, "cpu_devices": devices, "samples": n, "wall_s": wall})
+            say(f"  {wall:.2f} s")
+    return rows
 
 
 def argparse_help() -> str:

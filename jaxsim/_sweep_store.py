@@ -529,7 +529,7 @@ class SweepResult:
 def _csv_text(columns: Mapping[str, np.ndarray]) -> str:
     def fmt(a: np.ndarray) -> list[str]:
         if a.dtype.kind == "f":
-            return [repr(float(v)) for v in a]
+            return list(map(repr, a.tolist()))  # Python floats: the shortest repr that round-trips
         if a.dtype.kind == "b":
             return ["True" if v else "False" for v in a]
         return [str(v) for v in a.tolist()]
