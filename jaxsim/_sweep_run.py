@@ -29,6 +29,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ._interrupts import keep_interrupts
 from ._progress import Progress
 from ._summary import metric_names as _metric_names
 from ._sensor import SENSOR_FIELDS, Sensor
@@ -365,20 +366,21 @@ def run_sweep(
             progress = sys.stderr.isatty() or len(todo) > 1
         bar = Progress(total_rows, done_rows, label=spec.name, enabled=progress)
         computed = 0
-        for j in todo:
-            if max_chunks is not None and computed >= max_chunks:
-                break
-            start, stop = plan[j]
-            arrays = compute_chunk(spec, table, start, stop, devices=devices, chunk_size=size,
-                                   trajectories_every=trajectories_every)
-            if sd is not None:
-                sd.write(j, arrays)
-            if sh is None:
-                held[j] = arrays
-            computed += 1
-            bar.update(stop - start, failed=int(np.sum(arrays["failed"])))
-            if on_chunk is not None:
-                on_chunk(j, arrays)
+        with keep_interrupts():  # a Ctrl-C that lands in a gc callback still stops the run
+            for j in todo:
+                if max_chunks is not None and computed >= max_chunks:
+                    break
+                start, stop = plan[j]
+                arrays = compute_chunk(spec, table, start, stop, devices=devices, chunk_size=size,
+                                       trajectories_every=trajectories_every)
+                if sd is not None:
+                    sd.write(j, arrays)
+                if sh is None:
+                    held[j] = arrays
+                computed += 1
+                bar.update(stop - start, failed=int(np.sum(arrays["failed"])))
+                if on_chunk is not None:
+                    on_chunk(j, arrays)
         if sh is not None or len(held) < len(plan):
             return None
         return finish(out_dir, spec, meta, [held[j] for j in range(len(plan))], trajectories_every)

@@ -44,6 +44,8 @@ import os
 import sys
 import tempfile
 
+from ._interrupts import keep_interrupts
+
 # command -> (module, one-line help). Each module has ``add_arguments(parser)`` and ``run(args)``.
 COMMANDS = {
     "simulate": ("jaxsim._cli_simulate", "one closed-loop run on the default preset (metrics + plot)"),
@@ -173,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
-        return int(module.run(args) or 0)
+        with keep_interrupts():  # a Ctrl-C that lands in a gc callback still stops the command
+            return int(module.run(args) or 0)
     except KeyboardInterrupt as err:
         if debug:
             raise

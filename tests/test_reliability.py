@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import types
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -431,3 +432,35 @@ def test_reliability_doc_names_existing_tests():
     assert cited
     for path, name in cited:
         assert re.search(rf"^def {name}\(", (ROOT / path).read_text(), re.M), f"{path}::{name} not found"
+
+
+def test_a_ctrl_c_swallowed_by_a_finaliser_still_interrupts():
+    """A SIGINT whose KeyboardInterrupt lands in a gc callback or a __del__ is only printed
+    by Python ("Exception ignored ..."), and the run goes on; under keep_interrupts (the CLI
+    and run_sweep) it is raised again in the main thread."""
+    from jaxsim._interrupts import keep_interrupts
+
+    class Finaliser:
+        def __del__(self):
+            raise KeyboardInterrupt  # what a Ctrl-C arriving inside a finaliser looks like
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with keep_interrupts():
+                obj = Finaliser()
+                del obj
+                for _ in range(200):  # the interrupt surfaces at the next bytecode boundary
+                    time.sleep(0.001)
+        # Without the guard the same interrupt is lost (the control case).
+        seen = []
+        hook, sys.unraisablehook = sys.unraisablehook, lambda u: seen.append(u.exc_type)
+        try:
+            obj = Finaliser()
+            del obj
+            time.sleep(0.01)
+        finally:
+            sys.unraisablehook = hook
+        assert seen == [KeyboardInterrupt]
+    finally:
+        signal.signal(signal.SIGINT, previous)
