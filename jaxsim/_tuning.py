@@ -624,6 +624,23 @@ def _setup(params, gains0, reference, mask, parameterization, sim_kwargs):
     return dtype, gains0, gmap, reference
 
 
+def _checked_loss(fn, params, gains0, reference, mask, parameterization, sim_kwargs, *, max_time, forward_time,
+                  risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
+                  divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity, margin_params):
+    """A loss-based tuner's shared set-up: its loss and budget options checked (before any
+    tracing), then ``_setup`` and ``make_loss``. Returns (dtype, gains0, gain map, reference, loss)."""
+    _check_loss_options(fn, risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
+                        divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity)
+    _check_budget(fn, max_time, forward_time)
+    dtype, gains0, gmap, reference = _setup(params, gains0, reference, mask, parameterization, sim_kwargs)
+    loss = make_loss(params, reference, gain_map=gmap, risk=risk, cvar_alpha=cvar_alpha,
+                     overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
+                     voltage_limit=voltage_limit, divergence_penalty=divergence_penalty, margin_weight=margin_weight,
+                     min_phase_margin=min_phase_margin, max_sensitivity=max_sensitivity,
+                     margin_params=margin_params, **sim_kwargs)
+    return dtype, gains0, gmap, reference, loss
+
+
 def forward_run_time(fn: Callable, *args, repeats: int = 3) -> float:
     """Process CPU time of one call of ``fn(*args)`` [s], the median of ``repeats`` calls.
 
@@ -824,15 +841,12 @@ def tune(
         _check_number("tune", "learning_rate", learning_rate, "theta/step", lo=0.0)
     if gradient not in GRADIENT_MODES:
         raise ValueError(f"tune: gradient mode must be one of {GRADIENT_MODES}, got {gradient!r}")
-    _check_loss_options("tune", risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
-                        divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity)
-    _check_budget("tune", max_time, forward_time)
-    dtype, gains0, gmap, reference = _setup(params, gains0, reference, mask, parameterization, sim_kwargs)
-    loss = make_loss(params, reference, gain_map=gmap, risk=risk, cvar_alpha=cvar_alpha,
-                     overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
-                     voltage_limit=voltage_limit, divergence_penalty=divergence_penalty, margin_weight=margin_weight,
-                     min_phase_margin=min_phase_margin, max_sensitivity=max_sensitivity,
-                     margin_params=margin_params, **sim_kwargs)
+    dtype, gains0, gmap, reference, loss = _checked_loss(
+        "tune", params, gains0, reference, mask, parameterization, sim_kwargs, max_time=max_time, forward_time=forward_time,
+        risk=risk, cvar_alpha=cvar_alpha, overshoot_weight=overshoot_weight, effort_weight=effort_weight,
+        voltage_weight=voltage_weight, voltage_limit=voltage_limit, divergence_penalty=divergence_penalty,
+        verbose=verbose, margin_weight=margin_weight, min_phase_margin=min_phase_margin,
+        max_sensitivity=max_sensitivity, margin_params=margin_params)
     vg = value_and_grad_fn(loss, gradient)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
 
@@ -935,15 +949,12 @@ def tune_lbfgs(
     _check_int("tune_lbfgs", "memory_size", memory_size, 1)
     _check_int("tune_lbfgs", "max_linesearch_steps", max_linesearch_steps, 1)
     _check_number("tune_lbfgs", "gtol", gtol, "rad", lo=0.0, lo_open=False)
-    _check_loss_options("tune_lbfgs", risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight,
-                        voltage_limit, divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity)
-    _check_budget("tune_lbfgs", max_time, forward_time)
-    dtype, gains0, gmap, reference = _setup(params, gains0, reference, mask, "log", sim_kwargs)
-    loss = make_loss(params, reference, gain_map=gmap, risk=risk, cvar_alpha=cvar_alpha,
-                     overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
-                     voltage_limit=voltage_limit, divergence_penalty=divergence_penalty, margin_weight=margin_weight,
-                     min_phase_margin=min_phase_margin, max_sensitivity=max_sensitivity,
-                     margin_params=margin_params, **sim_kwargs)
+    dtype, gains0, gmap, reference, loss = _checked_loss(
+        "tune_lbfgs", params, gains0, reference, mask, "log", sim_kwargs, max_time=max_time, forward_time=forward_time,
+        risk=risk, cvar_alpha=cvar_alpha, overshoot_weight=overshoot_weight, effort_weight=effort_weight,
+        voltage_weight=voltage_weight, voltage_limit=voltage_limit, divergence_penalty=divergence_penalty,
+        verbose=verbose, margin_weight=margin_weight, min_phase_margin=min_phase_margin,
+        max_sensitivity=max_sensitivity, margin_params=margin_params)
     # initial_guess_strategy "one": try the full quasi-Newton step first (optax's advice for L-BFGS).
     opt = optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(
         max_linesearch_steps=max_linesearch_steps, initial_guess_strategy="one"))
@@ -1315,21 +1326,18 @@ def tune_gradient_free(
     _check_int(fn, "seed", seed, 0)
     if population is not None:
         _check_int(fn, "population", population, 2)
-    _check_loss_options(fn, risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
-                        divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity)
-    _check_budget(fn, max_time, forward_time)
+    dtype, gains0, gmap, reference, loss = _checked_loss(
+        fn, params, gains0, reference, mask, parameterization, sim_kwargs, max_time=max_time, forward_time=forward_time,
+        risk=risk, cvar_alpha=cvar_alpha, overshoot_weight=overshoot_weight, effort_weight=effort_weight,
+        voltage_weight=voltage_weight, voltage_limit=voltage_limit, divergence_penalty=divergence_penalty,
+        verbose=verbose, margin_weight=margin_weight, min_phase_margin=min_phase_margin,
+        max_sensitivity=max_sensitivity, margin_params=margin_params)
     if method == "cma-es":
         try:
             import cma
         except ImportError as err:  # an optional dependency: the tune / test extras
             raise ImportError("tune_gradient_free(method='cma-es') needs pycma: pip install cma "
                               "(or the jaxsim-backlash[tune] extra)") from err
-    dtype, gains0, gmap, reference = _setup(params, gains0, reference, mask, parameterization, sim_kwargs)
-    loss = make_loss(params, reference, gain_map=gmap, risk=risk, cvar_alpha=cvar_alpha,
-                     overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
-                     voltage_limit=voltage_limit, divergence_penalty=divergence_penalty, margin_weight=margin_weight,
-                     min_phase_margin=min_phase_margin, max_sensitivity=max_sensitivity,
-                     margin_params=margin_params, **sim_kwargs)
     k = gmap.size
     theta0 = jnp.zeros((k,), dtype)
     w0 = time.perf_counter()
