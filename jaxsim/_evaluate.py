@@ -14,8 +14,9 @@ every key against ``summarize(simulate(...))``):
 * the per-segment MATLAB ``stepinfo`` fields follow ``jaxsim._metrics._stepinfo_masked``
   online, segment by segment (segments are static index ranges of the sample grid).
   Each event keeps the sample pair it happens on, and the crossing is interpolated
-  once, when the segment closes: the rise pairs (the first sample at or past the upper
-  limit, the last pass upward through the lower one before it); the settling exit (the
+  once, after the loop, from the state the segment closed with: the rise pairs (the
+  first sample at or past the upper limit, the last pass upward through the lower one
+  before it); the settling exit (the
   pair after the last sample outside the band; NaN if the segment ends outside it); the
   transient exit, with the band relative to the running peak error, which is exact:
   the sample that sets the final peak error lies outside its own band, so the last
@@ -96,13 +97,26 @@ class MetricsObserver:
 
     The loop hands over blocks of a few saved samples; the block's samples are folded in
     one after the other by the same per-sample rules, unrolled, so that XLA fuses each
-    accumulator's updates over the block into one vectorised kernel. A block that lies
-    inside one segment (nearly all) takes a path without segment masks. Why this shape,
+    accumulator's updates over the block into one vectorised kernel. Why this shape,
     measured on the 2-core Xeon (float64, 1024 runs, 20 s): each accumulator is its own
     CPU kernel, so updating them once per sample cost about as much as the simulation
     step itself (~60 kernels per sample); reductions over a block axis cost ~0.7 ns per
     element, an unrolled chain of 4 elementwise updates ~0.09 ns. Blocks of 4 gave the
-    best run time at the lowest compile time (8 and 16 ran the same, compiling slower).
+    best run time at the lowest compile time (8 and 16 ran the same, compiling slower;
+    25 took minutes to compile, so the unrolled chain must stay short).
+
+    The stepinfo state lives in one row per segment, read and written in place by the
+    block that runs in that segment, so a closing segment needs no branch: after the
+    loop each row holds its segment's state as it closed, and the nine fields of every
+    segment are computed once, at the end. When every segment starts on a multiple of
+    the block length (the paper's reference and every staircase on the step grid),
+    ``block_length`` picks such blocks: each lies in one segment and is folded without
+    masks. Otherwise blocks may straddle a boundary and every sample is masked by its
+    segment. Measured (AMD EPYC, 2 cores, float64, 1024 runs, 20 s, paper reference),
+    against a branch per block between a mask-free and a masked fold, with the fields
+    computed as each segment closed: compile 2.1-2.2 s instead of 3.9-4.0 s, and the
+    whole monte_carlo.toml study on two devices 14.3 s instead of 18.5 s, with the same
+    bits.
 
     Attributes:
         starts: segment start times [s] (static).
@@ -127,7 +141,16 @@ class MetricsObserver:
         # at most two segments, and closes at most one.
         lengths = [b - a + 1 for a, b in zip(self.first_index, self.last_index) if a >= 0]
         cap = min([self.max_block] + [n + 1 for n in lengths])
-        return max(d for d in range(1, min(cap, n_saved) + 1) if n_saved % d == 0)
+        free = max(d for d in range(1, min(cap, n_saved) + 1) if n_saved % d == 0)
+        # Blocks that start where the segments start (the paper's and every staircase
+        # reference on the step grid) take ``_fold_aligned``, when they are as long.
+        aligned = max(d for d in range(1, min(self.max_block, n_saved) + 1)
+                      if n_saved % d == 0 and self._aligned(d))
+        return max(free, aligned)
+
+    def _aligned(self, n_b: int) -> bool:
+        """Whether blocks of ``n_b`` samples starting at multiples of ``n_b`` lie in one segment each."""
+        return all(a % n_b == 0 for a in self.first_index if a >= 0)
 
     # -- state ------------------------------------------------------------------------
 
@@ -150,14 +173,16 @@ class MetricsObserver:
         seg = dict(yinit=zero, risen=false, lo_j=izero, lo_y0=zero, lo_y1=zero, hi_j=izero, hi_y0=zero, hi_y1=zero,
                    smin=zero, smax=zero, ymin=zero, ymax=zero, pk=zero, pk_j=izero, s_viol=false, s_j=izero,
                    s_y0=zero, s_y1=zero, m_err=zero, r_viol=false, r_j=izero, r_y0=zero, r_y1=zero)
-        out = jnp.full((len(STEP_FIELDS), n_seg) + shape, jnp.nan, dtype)
-        return dict(glob=glob, seg=seg, out=out, yfinal=yfinal, h=time_at(1) - time_at(0))
+        # One row of stepinfo state per segment, updated in place while the segment runs:
+        # after the loop each row holds its segment's state as it closed.
+        segs = jax.tree_util.tree_map(lambda a: jnp.zeros((n_seg,) + a.shape, a.dtype), seg)
+        return dict(glob=glob, segs=segs, yfinal=yfinal, h=time_at(1) - time_at(0))
 
     def block(self, state, samples: Sample, after):
         return self._fold(state, samples), None
 
     def finish(self, state, stacked, last: Sample, n_samples):
-        state = self._fold(state, last)
+        state = self._fold(state, last, static_j=n_samples - 1)
         g = state["glob"]
         n = n_samples
         h = state["h"]
@@ -177,9 +202,11 @@ class MetricsObserver:
             "overshoot_ms": g["over"] / n,
             "voltage_excess_ms": g["vex"] / n if "vex" in g else jnp.zeros_like(g["sse"]),
         }
-        for k in range(len(self.starts)):
-            for i, field in enumerate(STEP_FIELDS):
-                out[f"seg{k}_{field}"] = state["out"][i, k]
+        if self.starts:
+            table = self._segment_fields(state)
+            for k in range(len(self.starts)):
+                for i, field in enumerate(STEP_FIELDS):
+                    out[f"seg{k}_{field}"] = table[i, k]
         return _with_flags(out, last.bad[0], self.starts)
 
     def assemble(self, lanes, t, ref, batch_shape):
@@ -187,7 +214,9 @@ class MetricsObserver:
 
     # -- folding a block ----------------------------------------------------------------
 
-    def _fold(self, state, s: Sample):
+    def _fold(self, state, s: Sample, static_j=None):
+        """Fold the samples of ``s`` into the state (``static_j``: the one sample's index, known
+        statically, as it is for the last sample)."""
         n_b = s.j.shape[0]
         g = state["glob"]
         y_prev = g["prev_y"]  # the sample before the block
@@ -198,43 +227,83 @@ class MetricsObserver:
             return state
         firsts = np.asarray(self.first_index)
         present = firsts >= 0
+        if not present.any():
+            return state
+        starts_late = firsts[present].min() > 0  # samples before the first segment
+        # The segment of sample j: the last present segment whose first sample is <= j
+        # (-1 before the first); segments without samples are skipped.
+        which = jnp.asarray(np.flatnonzero(present), jnp.int32)
+        opening = jnp.asarray(firsts[present], jnp.int32)
+        segment_of = lambda jj: (lambda pos: jnp.where(pos >= 0, which[jnp.maximum(pos, 0)], -1))(
+            jnp.sum(jj[..., None] >= opening, axis=-1) - 1)
         firsts = jnp.asarray(np.where(present, firsts, np.iinfo(np.int32).max), jnp.int32)
         lasts = jnp.asarray(np.where(present, self.last_index, -1), jnp.int32)
         j = s.j.astype(jnp.int32)
-        seg_of = jnp.sum(j[:, None] >= firsts[None, :], axis=1) - 1  # (B,) segment of each sample
+        ys = [s.z[q, 0] for q in range(n_b)]
+        prevs = [y_prev] + ys[:-1]
+        segs = state["segs"]
+        row = lambda k: jax.tree_util.tree_map(lambda buf: jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False),
+                                               segs)
+        put = lambda segs, k, c: jax.tree_util.tree_map(
+            lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, k, 0), segs, c)
+        if static_j is not None:
+            # One sample of a known segment: rows picked and put back by static slices,
+            # which XLA fuses into the fields' computation (dynamic row updates here are
+            # a kernel each, run once).
+            k = int(np.flatnonzero(present & (np.asarray(self.first_index) <= static_j))[-1]) \
+                if (present & (np.asarray(self.first_index) <= static_j)).any() else -1
+            if k < 0 or static_j > self.last_index[k]:
+                return state
+            c = jax.tree_util.tree_map(lambda buf: buf[k], segs)
+            new = self._segment_update(c, ys[0], prevs[0], j[0], state["yfinal"][k],
+                                       jnp.asarray(static_j == self.first_index[k]))
+            segs = jax.tree_util.tree_map(lambda buf, v: jnp.concatenate([buf[:k], v[None], buf[k + 1:]]), segs, new)
+            return dict(state, segs=segs)
+        if self._aligned(n_b):
+            # The block lies in one segment: it can open it only at its first sample, and
+            # nothing after a closing sample is folded into the row. No masks.
+            seg = segment_of(j[0])
+            k = jnp.maximum(seg, 0)
+            opens = j[0] == firsts[k]
+            yfinal = state["yfinal"][k]
+            c = new = row(k)
+            for q in range(n_b):
+                new = self._segment_update(new, ys[q], prevs[q], j[q], yfinal, opens if q == 0 else jnp.asarray(False))
+            if starts_late:
+                inside = seg >= 0
+                new = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), new, c)
+            return dict(state, segs=put(segs, k, new))
+        # A block that may straddle a boundary: every sample masked by its segment.
+        seg_of = segment_of(j)  # (B,)
         k_of = jnp.maximum(seg_of, 0)
         inside = (seg_of >= 0) & (j <= lasts[k_of])
         opens = inside & (j == firsts[k_of])
         closes = inside & (j == lasts[k_of])
         yfinal = state["yfinal"][k_of]
-        ys = [s.z[q, 0] for q in range(n_b)]
-        prevs = [y_prev] + ys[:-1]
+        c = row(k_of[0])
+        for q in range(n_b):
+            new = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], opens[q])
+            c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
+            if q < n_b - 1:  # a segment that closes here keeps its state as it closes
+                kept = jax.tree_util.tree_map(lambda a, b: jnp.where(closes[q], a, b), c, row(k_of[q]))
+                segs = put(segs, k_of[q], kept)
+        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[-1], a, b), c, row(k_of[-1]))
+        return dict(state, segs=put(segs, k_of[-1], kept))
 
-        def inner(args):
-            # Every sample inside one segment that neither opens nor closes here: the
-            # common block, folded without masks.
-            c, out = args
-            for q in range(n_b):
-                c = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], jnp.asarray(False))
-            return c, out
+    def _segment_fields(self, state):
+        """The stepinfo table (9, n_segments, *size) from the segments' final states.
 
-        def boundary(args):
-            c, out = args
-            closed, closed_k, any_closed = c, k_of[0], jnp.asarray(False)
-            for q in range(n_b):
-                new = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], opens[q])
-                c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
-                # At most one segment closes in a block: keep its state as it closes.
-                closed = jax.tree_util.tree_map(lambda a, b: jnp.where(closes[q], a, b), c, closed)
-                closed_k = jnp.where(closes[q], k_of[q], closed_k)
-                any_closed = any_closed | closes[q]
-            fields = self._fields(closed, closed_k, state["yfinal"][closed_k], state["h"], firsts[closed_k])
-            rows = jnp.where(any_closed, fields, out[:, closed_k])
-            return c, out.at[:, closed_k].set(rows)
-
-        plain = jnp.all(inside) & ~jnp.any(opens | closes)
-        c, out = jax.lax.cond(plain, inner, boundary, (state["seg"], state["out"]))
-        return dict(state, seg=c, out=out)
+        Elementwise over the segments, so it is traced and compiled once whatever their
+        number.
+        """
+        c = state["segs"]
+        size = c["yinit"].shape[1:]
+        col = lambda a: jnp.asarray(a).reshape((-1,) + (1,) * len(size))
+        firsts = np.asarray(self.first_index)
+        present = firsts >= 0
+        k = np.arange(len(self.starts))
+        table = self._fields(c, col(k), col(state["yfinal"]), state["h"], col(np.where(present, firsts, 0)))
+        return jnp.where(col(present)[None], table, jnp.asarray(jnp.nan, table.dtype))
 
     def _global(self, g, j, z, mode, u, r):
         """One sample of the run-wide accumulators (minimal state: each is a kernel)."""

@@ -49,6 +49,8 @@ def _random_params(n, seed):
 
 REFERENCES = {
     "paper": (jaxsim.paper_reference(t_reverse=1.5), 3.0),
+    # A jump at an odd sample: blocks straddle it (MetricsObserver's masked path).
+    "paper_odd_jump": (jaxsim.paper_reference(t_reverse=1.203), 2.5),
     "step": (jaxsim.step(0.5, t_step=0.2), 2.0),
     "steps": (jaxsim.steps([0.0, 0.7, 1.4, 2.2], [0.4, -0.3, 0.6, 0.0]), 3.0),
     "square_wave": (jaxsim.square_wave(0.3, period=1.0), 3.0),
