@@ -126,6 +126,8 @@ class MetricsObserver:
         rise_limits: (lo, hi) fractions of the step for the rise time.
         voltage_limit: V_lim of ``voltage_excess_ms`` [V].
         max_block: the longest block [samples].
+        keys: the metrics to return (default all): the compiled program computes only
+            what they need.
     """
 
     starts: tuple
@@ -135,6 +137,7 @@ class MetricsObserver:
     rise_limits: tuple = (0.1, 0.9)
     voltage_limit: float = float("inf")
     max_block: int = 4
+    keys: Optional[tuple] = None
 
     def block_length(self, n_saved: int) -> int:
         # At most one sample longer than the shortest segment: a block then holds parts of
@@ -173,10 +176,10 @@ class MetricsObserver:
         seg = dict(yinit=zero, risen=false, lo_j=izero, lo_y0=zero, lo_y1=zero, hi_j=izero, hi_y0=zero, hi_y1=zero,
                    smin=zero, smax=zero, ymin=zero, ymax=zero, pk=zero, pk_j=izero, s_viol=false, s_j=izero,
                    s_y0=zero, s_y1=zero, m_err=zero, r_viol=false, r_j=izero, r_y0=zero, r_y1=zero)
-        # One row of stepinfo state per segment, updated in place while the segment runs:
-        # after the loop each row holds its segment's state as it closed.
+        # One row of stepinfo state per segment (see ``_fold``): after the loop each row
+        # holds its segment's state as it closed.
         segs = jax.tree_util.tree_map(lambda a: jnp.zeros((n_seg,) + a.shape, a.dtype), seg)
-        return dict(glob=glob, segs=segs, yfinal=yfinal, h=time_at(1) - time_at(0))
+        return dict(glob=glob, seg=seg, segs=segs, yfinal=yfinal, h=time_at(1) - time_at(0))
 
     def block(self, state, samples: Sample, after):
         return self._fold(state, samples), None
@@ -207,7 +210,8 @@ class MetricsObserver:
             for k in range(len(self.starts)):
                 for i, field in enumerate(STEP_FIELDS):
                     out[f"seg{k}_{field}"] = table[i, k]
-        return _with_flags(out, last.bad[0], self.starts)
+        out = _with_flags(out, last.bad[0], self.starts)
+        return out if self.keys is None else {k: out[k] for k in self.keys}
 
     def assemble(self, lanes, t, ref, batch_shape):
         return {k: v.reshape(batch_shape) for k, v in lanes.items()} if batch_shape else lanes
@@ -242,53 +246,48 @@ class MetricsObserver:
         ys = [s.z[q, 0] for q in range(n_b)]
         prevs = [y_prev] + ys[:-1]
         segs = state["segs"]
-        row = lambda k: jax.tree_util.tree_map(lambda buf: jax.lax.dynamic_index_in_dim(buf, k, 0, keepdims=False),
-                                               segs)
+        # The running segment's state is carried as it is (``seg``); after each block it is
+        # also written into its segment's row, which the loop never reads: the last write
+        # to a row is its segment's state as it closed, and the writes need no branch.
         put = lambda segs, k, c: jax.tree_util.tree_map(
             lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, k, 0), segs, c)
+        c = state["seg"]
         if static_j is not None:
-            # One sample of a known segment: rows picked and put back by static slices,
-            # which XLA fuses into the fields' computation (dynamic row updates here are
-            # a kernel each, run once).
+            # One sample of a known segment (the last): its row is put back by static
+            # slices, which XLA fuses into the fields' computation.
             k = int(np.flatnonzero(present & (np.asarray(self.first_index) <= static_j))[-1]) \
                 if (present & (np.asarray(self.first_index) <= static_j)).any() else -1
             if k < 0 or static_j > self.last_index[k]:
                 return state
-            c = jax.tree_util.tree_map(lambda buf: buf[k], segs)
             new = self._segment_update(c, ys[0], prevs[0], j[0], state["yfinal"][k],
                                        jnp.asarray(static_j == self.first_index[k]))
             segs = jax.tree_util.tree_map(lambda buf, v: jnp.concatenate([buf[:k], v[None], buf[k + 1:]]), segs, new)
-            return dict(state, segs=segs)
+            return dict(state, seg=new, segs=segs)
         if self._aligned(n_b):
-            # The block lies in one segment: it can open it only at its first sample, and
-            # nothing after a closing sample is folded into the row. No masks.
+            # The block lies in one segment: it can open it only at its first sample. No masks.
             seg = segment_of(j[0])
             k = jnp.maximum(seg, 0)
             opens = j[0] == firsts[k]
             yfinal = state["yfinal"][k]
-            c = new = row(k)
+            new = c
             for q in range(n_b):
                 new = self._segment_update(new, ys[q], prevs[q], j[q], yfinal, opens if q == 0 else jnp.asarray(False))
             if starts_late:
                 inside = seg >= 0
                 new = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), new, c)
-            return dict(state, segs=put(segs, k, new))
-        # A block that may straddle a boundary: every sample masked by its segment.
+            return dict(state, seg=new, segs=put(segs, k, new))
+        # A block that may straddle a boundary: every sample masked by its segment, and
+        # written into its segment's row.
         seg_of = segment_of(j)  # (B,)
         k_of = jnp.maximum(seg_of, 0)
         inside = (seg_of >= 0) & (j <= lasts[k_of])
         opens = inside & (j == firsts[k_of])
-        closes = inside & (j == lasts[k_of])
         yfinal = state["yfinal"][k_of]
-        c = row(k_of[0])
         for q in range(n_b):
             new = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], opens[q])
             c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
-            if q < n_b - 1:  # a segment that closes here keeps its state as it closes
-                kept = jax.tree_util.tree_map(lambda a, b: jnp.where(closes[q], a, b), c, row(k_of[q]))
-                segs = put(segs, k_of[q], kept)
-        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[-1], a, b), c, row(k_of[-1]))
-        return dict(state, segs=put(segs, k_of[-1], kept))
+            segs = put(segs, k_of[q], c)
+        return dict(state, seg=c, segs=segs)
 
     def _segment_fields(self, state):
         """The stepinfo table (9, n_segments, *size) from the segments' final states.
@@ -448,7 +447,8 @@ def evaluate(
         params: ``Params`` (any batch shape on the leaves).
         gains: ``Gains``.
         reference: a jaxsim reference (default ``paper_reference()``).
-        metrics: the keys to return (default all of ``metric_names(n_segments)``).
+        metrics: the keys to return (default all of ``metric_names(n_segments)``); only
+            what they need is computed (``metrics=["rmse"]`` compiles and runs faster).
         segment_starts: start times [s] of the reference's constant pieces for the step
             metrics; default from the reference (``reference_segments``; none for a smooth
             one). Needed explicitly only when the reference's leaves are traced.
@@ -490,7 +490,8 @@ def evaluate(
     if not float(voltage_limit) >= 0:
         raise ValueError(f"voltage_limit must be >= 0 [V] (inf: none), got {voltage_limit!r}")
     observer = MetricsObserver(starts, tuple(first_index), tuple(int(i) for i in tab["last_index"]),
-                               float(settling_threshold), voltage_limit=float(voltage_limit))
+                               float(settling_threshold), voltage_limit=float(voltage_limit),
+                               keys=None if metrics is None else tuple(dict.fromkeys(metrics)))
     out = run(setup, observer)  # a dict through jit: keys come back sorted
     return {k: out[k] for k in (names if metrics is None else metrics)}
 
