@@ -208,6 +208,7 @@ def simulate(
     disturbance: Any = None,
     sensor: Optional[Sensor] = None,
     anti_windup: str = "clamp",
+    _drive_only: Any = None,
 ) -> Trajectory:
     """Simulate the closed loop: hybrid plant + switched (or drive-only) PID.
 
@@ -256,6 +257,11 @@ def simulate(
             outward) or ``"back_calculation"`` (the integral is driven back by the
             saturation excess over ``gains.Tt``; continuous, so gradients through the
             limit are right); see ``jaxsim._control.integrator_rate``.
+        _drive_only: internal (sweeps): a boolean scalar, possibly traced, with
+            ``controller="switched"``; True runs the drive-only controller in the switched
+            controller's compiled program, so that one compile serves both (the same
+            operations; equal to rounding, since XLA may contract a multiply-add
+            differently in another program).
 
     Friction is included when any of the ``Params`` friction fields is nonzero (or
     traced); with all of them 0 (the preset) the loop skips it.
@@ -274,7 +280,7 @@ def simulate(
                     contact_law=contact_law, controller_period=controller_period, checkpoint=checkpoint,
                     divergence_threshold=divergence_threshold, mode_temperature=mode_temperature,
                     devices=devices, lane_block=lane_block, disturbance=disturbance, sensor=sensor,
-                    anti_windup=anti_windup)
+                    anti_windup=anti_windup, _drive_only=_drive_only)
     return run(setup, TrajectoryObserver(buffered=not checkpoint))
 
 
@@ -284,7 +290,8 @@ class Setup:
 
     Attributes:
         arrays: ``(params, gains, reference, z0, dt, threshold, temperature, disturbance,
-            sensor)``, one dtype (the sensor's seed uint32; absent options None).
+            sensor, drive_only)``, one dtype (the sensor's seed uint32, drive_only bool;
+            absent options None).
         static: hashable options that fix the compiled program (step counts, names).
         batch_shape: the broadcast batch shape of the leaves.
         t_final: horizon [s] (a Python float).
@@ -307,8 +314,15 @@ class Setup:
 def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAULT_DT, controller="switched",
             x0=None, controller_state0=None, method="rk4", save_every=1, contact_law="linear",
             controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None,
-            devices=None, lane_block=None, disturbance=None, sensor=None, anti_windup="clamp") -> Setup:
+            devices=None, lane_block=None, disturbance=None, sensor=None, anti_windup="clamp",
+            _drive_only=None) -> Setup:
     """Validate ``simulate``'s arguments (before any tracing) and canonicalise them."""
+    if _drive_only is not None:
+        if controller != "switched" or mode_temperature is not None:
+            raise ValueError("_drive_only runs the drive-only controller inside the switched one: it needs "
+                             "controller='switched' and the hard mode switch (mode_temperature=None)")
+        if np.shape(_drive_only) != ():
+            raise ValueError(f"_drive_only must be a boolean scalar, got shape {np.shape(_drive_only)}")
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
         params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
@@ -344,7 +358,8 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
         sensor = sensor.canonical(dtype)
     batch_shape = _leaf_batch_shape(params, gains, z0, disturbance, sensor)
     arrays = (params, gains, reference, z0, jnp.asarray(dt, dtype=dtype), jnp.asarray(divergence_threshold, dtype=dtype),
-              None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype), disturbance, sensor)
+              None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype), disturbance, sensor,
+              None if _drive_only is None else jnp.asarray(_drive_only, dtype=bool))
     devices = _devices.local_devices(devices)
     if lane_block is None:
         lane_block = _devices.default_lane_block(devices, np.dtype(dtype).itemsize)
@@ -479,7 +494,8 @@ class TrajectoryObserver:
                      "checkpoint", "batch_shape", "observer", "devices", "lane_block", "anti_windup", "friction",
                      "estimates", "noisy", "quantised"),
 )
-def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturbance, sensor, *, n_steps, save_every,
+def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturbance, sensor, drive_only, *, n_steps,
+             save_every,
              controller, contact_law, method, sample_every, checkpoint, batch_shape, observer, devices, lane_block,
              anti_windup, friction, estimates, noisy, quantised):
     size = math.prod(batch_shape)
@@ -492,6 +508,7 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturban
                   method=method, sample_every=sample_every, checkpoint=checkpoint, observer=observer,
                   anti_windup=anti_windup, friction=friction, estimates=estimates, noisy=noisy, quantised=quantised)
     loop = functools.partial(_loop, reference=reference, dt=dt, threshold=threshold, temperature=temperature,
+                             drive_only=drive_only,
                              **static)
 
     def to_minor(a, trailing=0):
@@ -561,7 +578,8 @@ def _signal_at(signal, t):
     return jax.vmap(lambda sig: sig(t), in_axes=(axes,), out_axes=-1)(signal)
 
 
-def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, n_steps, save_every, controller,
+def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, drive_only, n_steps, save_every,
+          controller,
           contact_law, method, sample_every, checkpoint, observer, anti_windup, friction, estimates, noisy, quantised):
     """The closed loop for one block of lanes (z0 (8, lanes) or (8,)): the observer's lane outputs."""
     step = INTEGRATORS[method]
@@ -581,6 +599,16 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
             return None
         return d_step if d_piecewise else _signal_at(d_in, t)
 
+    if drive_only is not None:
+        # The drive-only controller inside the switched one (``simulate``'s _drive_only):
+        # mode 2 takes mode 0's gains and the anti-drive is open-circuit (V_a = 0,
+        # d i_a = 0): the operations of controller="drive_only" on the same values.
+        def remap(a):
+            zero = jnp.zeros_like(a[1])
+            return jnp.stack([a[0], jnp.where(drive_only, zero, a[1]), jnp.where(drive_only, a[0], a[2])])
+
+        g_in = dataclasses.replace(g_in, kp=remap(g_in.kp), ki=remap(g_in.ki), kd=remap(g_in.kd))
+
     def noise_at(k):
         # The sensor's standard normal draws of step(s) k, (2, [B,] lanes); None if noiseless.
         return step_noise(s_in.seed, k, z0.dtype) if noisy else None
@@ -589,16 +617,22 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
         measured = None
         if s_in is not None:
             measured = measure(z[0], z[2], s_in, noise, noisy=noisy, quantised=quantised)
-        return controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
-                                 anti_windup=anti_windup, measured=measured, estimates=estimates)
+        p, u, dq, dxf, w = controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
+                                             anti_windup=anti_windup, measured=measured, estimates=estimates)
+        if drive_only is not None:
+            u = jnp.stack([u[0], jnp.where(drive_only, jnp.zeros_like(u[1]), u[1])])
+        return p, u, dq, dxf, w
 
     def plant_mode(z):
         r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
         return mode_from_deflection(r3, r4), None if temperature is None else mode_weights(r3, r4, temperature)
 
     def plant(z, u, p, w, d):
-        return plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w,
-                         friction=friction, disturbance=d)
+        dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w,
+                       friction=friction, disturbance=d)
+        if drive_only is not None:
+            dx = jnp.concatenate([dx[:5], jnp.where(drive_only, jnp.zeros_like(dx[5:]), dx[5:])])
+        return dx
 
     def closed_loop(t, z, r_step, d_step, noise):
         """(dz/dt, (mode, applied voltages)) of the continuous closed loop at (t, z)."""

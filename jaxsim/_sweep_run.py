@@ -110,14 +110,23 @@ class _Static:
     anti_windup: str = "clamp"
 
 
+# The controllers that share one compiled chunk: the drive-only PID runs inside the
+# switched controller's program (simulate's _drive_only flag, a traced argument), so a
+# sweep of both compiles once. Measured (AMD EPYC, 2 cores, float64, 4096 runs, 20 s): a
+# compile of the metrics program costs 2.2-2.6 s, and the drive-only runs take 1.13x as
+# long in the switched program (2.52 s against 2.23 s). Every sweep of either controller
+# uses it, so a row's numbers do not depend on which other controllers the sweep holds.
+_SHARED = ("switched", "drive_only")
+
+
 def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _Static:
-    return _Static(controller, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
+    return _Static("switched" if controller in _SHARED else controller, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
                    None if spec.controller_period is None else float(spec.controller_period),
                    float(spec.divergence_threshold), int(spec.metrics_every), float(spec.settling_threshold),
                    segment_starts(spec), trajectories_every, spec.anti_windup)
 
 
-def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, st: _Static, devices: tuple):
+def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, drive_only, st: _Static, devices: tuple):
     """Simulate one chunk of samples and reduce each run to its metrics (streamed).
 
     Args:
@@ -128,6 +137,8 @@ def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, st: _St
         disturbance: the rows' disturbance signal (leaves batched over the rows where it
             varies per row) or None.
         sensor: the rows' ``Sensor`` ((b,) leaves) or None.
+        drive_only: a boolean scalar for the switched program (True: the drive-only
+            controller's runs, see ``_SHARED``), else None.
         st: static options.
 
     Returns:
@@ -148,7 +159,7 @@ def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, st: _St
         controller_period=st.controller_period, divergence_threshold=st.divergence_threshold,
         # x0 carries the batch axis, so the runs are batched even if only gains vary.
         x0=jnp.zeros((b, 6), dtype), devices=devices, disturbance=disturbance, sensor=sensor,
-        anti_windup=st.anti_windup,
+        anti_windup=st.anti_windup, _drive_only=drive_only,
     )
     out = evaluate(params, gains, reference, segment_starts=st.starts, settling_threshold=st.settling_threshold,
                    save_every=st.metrics_every, **options)
@@ -236,7 +247,8 @@ def compute_chunk(spec: Sweep, table: Mapping[str, np.ndarray], start: int, stop
                            for f in SENSOR_FIELDS[:-1]},
                         seed=jnp.asarray(row_seeds(spec, "sensor", point, draw)))
     fn = _compiled(_static(spec, controller, trajectories_every), devices)
-    out = fn(cols, base_p, base_g, reference, disturbance, sensor)
+    drive_only = jnp.asarray(controller == "drive_only") if controller in _SHARED else None
+    out = fn(cols, base_p, base_g, reference, disturbance, sensor, drive_only)
     out = jax.tree_util.tree_map(lambda a: np.asarray(a)[:n], out)
     result = {k: table[k][start:stop] for k in table}
     result.update((k, out[k]) for k in metric_names(spec) + [k for k in out if k.startswith("traj_")] if k in out)

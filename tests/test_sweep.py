@@ -367,6 +367,50 @@ def test_dask_shards_equal_one_run(plain, tmp_path, monkeypatch):
             assert _equal(got[k], res[k][:32]), k
 
 
+def test_both_controllers_share_one_compiled_chunk(plain):
+    """The drive-only runs go through the switched controller's program (one compile per
+    sweep); their rows are the drive-only controller's numbers: against a direct
+    ``evaluate(controller="drive_only")`` of the same rows, equal to rounding (XLA may
+    contract a multiply-add differently in another program)."""
+    from jaxsim import _sweep_run
+
+    res, _ = plain
+    assert {_sweep_run._static(SPEC, c, None) for c in SPEC.controllers} == {_sweep_run._static(SPEC, "switched", None)}
+    table = sw.sample_table(SPEC)
+    rows = np.flatnonzero(res["controller"] == "drive_only")[16:32]  # B = 1 mm
+    p = Params.default(**{k: jax.numpy.asarray(table[k][rows]) for k in ("B", "m", "l", "K1d", "K2d")})
+    direct = jaxsim.evaluate(p, Gains.default(), paper_reference(t_reverse=1.0), t_final=2.0, controller="drive_only")
+    for k in direct:
+        a, b = np.asarray(direct[k]), res[k][rows]
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-15, err_msg=k)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=k)
+    assert np.all(res["peak_V_a"][rows] == 0) and np.all(res["energy_a"][rows] == 0)
+
+
+def test_drive_only_inside_the_switched_program_is_the_drive_only_controller():
+    """simulate's internal _drive_only flag: the drive-only trajectory to rounding (the
+    continuous and the sampled controller, clamp and back-calculation), the switched one
+    when False; only with the switched controller and the hard switch."""
+    p = Params.default(B=jax.numpy.asarray([3e-4, 1e-3, 2e-3]))
+    ref = paper_reference(t_reverse=0.5)
+    for opts in (dict(), dict(anti_windup="back_calculation"), dict(controller_period=4e-3)):
+        run = jax.jit(lambda p, flag: simulate(p, Gains.default(), ref, t_final=1.0, controller="switched",
+                                               _drive_only=flag, **opts))
+        for flag, ctrl in ((True, "drive_only"), (False, "switched")):
+            want = simulate(p, Gains.default(), ref, t_final=1.0, controller=ctrl, **opts)
+            got = run(p, flag)
+            for f in ("x", "u", "mode", "controller_state"):
+                a, b = np.asarray(getattr(want, f)), np.asarray(getattr(got, f))
+                # Another program: XLA may contract a multiply-add differently (measured:
+                # at most 9e-12 relative over 1 s).
+                np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12, err_msg=(opts, f))
+    for bad in (dict(controller="drive_only"), dict(mode_temperature=1e-3)):
+        with pytest.raises(ValueError, match="_drive_only"):
+            simulate(p, Gains.default(), ref, t_final=0.1, _drive_only=True, **bad)
+
+
 # --------------------------------------------------------------------------------------
 # Command line and usability
 # --------------------------------------------------------------------------------------
