@@ -22,7 +22,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 SCRIPTS = ["bench_compile", "bench_throughput", "bench_numba", "bench_diffrax", "bench_work_precision",
-           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select", "bench_evaluate", "bench_features"]
+           "bench_gradient", "bench_roofline", "bench_parallel", "bench_mode_select", "bench_evaluate", "bench_features",
+           "bench_sweep"]
 
 
 def _load(out: Path, name: str) -> dict | None:
@@ -84,6 +85,12 @@ def summarize(out: Path) -> str:
         rows.append(("sweep process / bare simulating process, 1024 x 20 s", "<= 1.5x",
                      f"{m['sweep_process_over_bare_process']:.2f}x", m["sweep_process_over_bare_process"] <= 1.5,
                      "wall time of whole processes, imports and compiles included"))
+        sw = data.get("bench_sweep")
+        study = {r["cpu_devices"]: r["wall_s"] for r in (sw or {}).get("study", [])}
+        if 1 in study and 2 in study:
+            rows.append(("the monte_carlo.toml study (2 x 4096 x 20 s), whole `jaxsim sweep` process",
+                         "<= 15 s (2 devices) / <= 25 s (1)", f"{study[2]:.1f} s / {study[1]:.1f} s",
+                         study[2] <= 15 and study[1] <= 25, "bench_sweep: imports, compile, run and files included"))
         rows.append(("metric runs/s vs the scipy loop (LSODA rtol 1e-5)", ">= 1000x",
                      f"{m['evaluate_vs_scipy_sims_per_s']:.0f}x", m["evaluate_vs_scipy_sims_per_s"] >= 1000,
                      "evaluate with every metric, batch 1024"))

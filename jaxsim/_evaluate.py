@@ -91,6 +91,11 @@ def segment_tables(n_samples: int, h: float, starts: Sequence[float], dtype) -> 
     return {"segment": seg, "first": first, "last": last, "last_index": last_index}
 
 
+# Sample-runs (saved samples x runs) from which evaluate folds blocks of 8 samples
+# instead of 4 (see MetricsObserver): 1024 runs of 20 s at dt = 1 ms are 2.0e7.
+LONG_BLOCKS = 1 << 24
+
+
 @dataclasses.dataclass(frozen=True)
 class MetricsObserver:
     """Accumulates ``summarize``'s metrics block by block (the observer of ``evaluate``).
@@ -101,22 +106,26 @@ class MetricsObserver:
     measured on the 2-core Xeon (float64, 1024 runs, 20 s): each accumulator is its own
     CPU kernel, so updating them once per sample cost about as much as the simulation
     step itself (~60 kernels per sample); reductions over a block axis cost ~0.7 ns per
-    element, an unrolled chain of 4 elementwise updates ~0.09 ns. Blocks of 4 gave the
-    best run time at the lowest compile time (8 and 16 ran the same, compiling slower;
-    25 took minutes to compile, so the unrolled chain must stay short).
+    element, an unrolled chain of 4 elementwise updates ~0.09 ns. Longer blocks run
+    faster and compile slower (AMD EPYC, alternating processes): for 1024 runs of 20 s,
+    blocks of 8 ran in 0.64-0.65 s against 0.70-0.82 s for blocks of 4; for one 2.8 s
+    run, the first call (compile-bound) took 10-20 % longer. So ``evaluate`` takes 8 for
+    workloads of at least ``LONG_BLOCKS`` sample-runs and 4 below; 25 took over two
+    minutes to compile, so the unrolled chain must stay short.
 
-    The stepinfo state lives in one row per segment, read and written in place by the
-    block that runs in that segment, so a closing segment needs no branch: after the
-    loop each row holds its segment's state as it closed, and the nine fields of every
-    segment are computed once, at the end. When every segment starts on a multiple of
-    the block length (the paper's reference and every staircase on the step grid),
-    ``block_length`` picks such blocks: each lies in one segment and is folded without
-    masks. Otherwise blocks may straddle a boundary and every sample is masked by its
-    segment. Measured (AMD EPYC, 2 cores, float64, 1024 runs, 20 s, paper reference),
-    against a branch per block between a mask-free and a masked fold, with the fields
-    computed as each segment closed: compile 2.1-2.2 s instead of 3.9-4.0 s, and the
-    whole monte_carlo.toml study on two devices 14.3 s instead of 18.5 s, with the same
-    bits.
+    The running segment's stepinfo state is carried through the loop and, after each
+    block, written into that segment's row of a table the loop never reads, so a closing
+    segment needs no branch: after the loop each row holds its segment's state as it
+    closed, and the nine fields of every segment are computed once, at the end. When
+    every segment starts on a multiple of the block length (the paper's reference and
+    every staircase on the step grid), ``block_length`` picks such blocks: each lies in
+    one segment and is folded without masks or branches. Otherwise a branch per block
+    sends the blocks that open or close a segment to a masked fold, sample by sample.
+    Measured (AMD EPYC, 2 cores, float64, 1024 runs, 20 s, paper reference) against a
+    branch per block between a mask-free and a masked fold, both unrolled, with the
+    fields computed as each segment closed: compile 2.2-2.4 s instead of 2.7-3.2 s in
+    alternating processes, with the same bits. A reference that jumps at an odd sample
+    (the branch) compiles in 3.5-3.9 s and runs within 10 % of the aligned case.
 
     Attributes:
         starts: segment start times [s] (static).
@@ -146,10 +155,11 @@ class MetricsObserver:
         cap = min([self.max_block] + [n + 1 for n in lengths])
         free = max(d for d in range(1, min(cap, n_saved) + 1) if n_saved % d == 0)
         # Blocks that start where the segments start (the paper's and every staircase
-        # reference on the step grid) take ``_fold_aligned``, when they are as long.
+        # reference on the step grid) fold without masks or branches: preferred unless
+        # they would be shorter than 4 samples while unaligned ones are longer.
         aligned = max(d for d in range(1, min(self.max_block, n_saved) + 1)
                       if n_saved % d == 0 and self._aligned(d))
-        return max(free, aligned)
+        return aligned if aligned >= min(4, free) else free
 
     def _aligned(self, n_b: int) -> bool:
         """Whether blocks of ``n_b`` samples starting at multiples of ``n_b`` lie in one segment each."""
@@ -263,30 +273,47 @@ class MetricsObserver:
                                        jnp.asarray(static_j == self.first_index[k]))
             segs = jax.tree_util.tree_map(lambda buf, v: jnp.concatenate([buf[:k], v[None], buf[k + 1:]]), segs, new)
             return dict(state, seg=new, segs=segs)
+        def unmasked(c, segs, k, opens):
+            # A block inside segment k that can open it only at its first sample.
+            new = c
+            for q in range(n_b):  # unrolled: see the class docstring
+                new = self._segment_update(new, ys[q], prevs[q], j[q], state["yfinal"][k],
+                                           opens if q == 0 else jnp.asarray(False))
+            return new, put(segs, k, new)
+
         if self._aligned(n_b):
-            # The block lies in one segment: it can open it only at its first sample. No masks.
+            # Every block lies in one segment: no masks.
             seg = segment_of(j[0])
             k = jnp.maximum(seg, 0)
-            opens = j[0] == firsts[k]
-            yfinal = state["yfinal"][k]
-            new = c
-            for q in range(n_b):
-                new = self._segment_update(new, ys[q], prevs[q], j[q], yfinal, opens if q == 0 else jnp.asarray(False))
-            if starts_late:
+            new, new_segs = unmasked(c, segs, k, j[0] == firsts[k])
+            if starts_late:  # a block before the first segment leaves the state as it is
                 inside = seg >= 0
                 new = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), new, c)
-            return dict(state, seg=new, segs=put(segs, k, new))
-        # A block that may straddle a boundary: every sample masked by its segment, and
-        # written into its segment's row.
+                new_segs = jax.tree_util.tree_map(lambda a, b: jnp.where(inside, a, b), new_segs, segs)
+            return dict(state, seg=new, segs=new_segs)
+        # Blocks may straddle a boundary: those inside one segment that neither open nor
+        # close it (nearly all) take the unmasked fold; the others fold sample by sample,
+        # each masked by its segment and written into its row, in a loop (one copy of the
+        # update, not n_b: their run time is negligible, their compile time is not).
         seg_of = segment_of(j)  # (B,)
         k_of = jnp.maximum(seg_of, 0)
         inside = (seg_of >= 0) & (j <= lasts[k_of])
         opens = inside & (j == firsts[k_of])
-        yfinal = state["yfinal"][k_of]
-        for q in range(n_b):
-            new = self._segment_update(c, ys[q], prevs[q], j[q], yfinal[q], opens[q])
-            c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
-            segs = put(segs, k_of[q], c)
+        closes = inside & (j == lasts[k_of])
+        ys_b = jnp.stack(ys)
+        prevs_b = jnp.stack(prevs)
+
+        def masked(args):
+            def one(q, carry):
+                c, segs = carry
+                new = self._segment_update(c, ys_b[q], prevs_b[q], j[q], state["yfinal"][k_of[q]], opens[q])
+                c = jax.tree_util.tree_map(lambda a, b: jnp.where(inside[q], a, b), new, c)
+                return c, put(segs, k_of[q], c)
+
+            return jax.lax.fori_loop(0, n_b, one, args)
+
+        plain = jnp.all(inside) & ~jnp.any(opens | closes)
+        c, segs = jax.lax.cond(plain, lambda args: unmasked(*args, k_of[0], jnp.asarray(False)), masked, (c, segs))
         return dict(state, seg=c, segs=segs)
 
     def _segment_fields(self, state):
@@ -491,7 +518,8 @@ def evaluate(
         raise ValueError(f"voltage_limit must be >= 0 [V] (inf: none), got {voltage_limit!r}")
     observer = MetricsObserver(starts, tuple(first_index), tuple(int(i) for i in tab["last_index"]),
                                float(settling_threshold), voltage_limit=float(voltage_limit),
-                               keys=None if metrics is None else tuple(dict.fromkeys(metrics)))
+                               keys=None if metrics is None else tuple(dict.fromkeys(metrics)),
+                               max_block=8 if n_samples * int(np.prod(setup.batch_shape)) >= LONG_BLOCKS else 4)
     out = run(setup, observer)  # a dict through jit: keys come back sorted
     return {k: out[k] for k in (names if metrics is None else metrics)}
 
