@@ -16,8 +16,8 @@ every key against ``summarize(simulate(...))``):
   Each event keeps the sample pair it happens on, and the crossing is interpolated
   once, after the loop, from the state the segment closed with: the rise pairs (the
   first sample at or past the upper limit, the last pass upward through the lower one
-  before it); the settling exit (the
-  pair after the last sample outside the band; NaN if the segment ends outside it); the
+  before it); the settling exit (the pair after the last sample outside the band; NaN
+  if the segment ends outside it); the
   transient exit, with the band relative to the running peak error, which is exact:
   the sample that sets the final peak error lies outside its own band, so the last
   violation of the final band is never earlier than the final peak, after which the
@@ -239,18 +239,18 @@ class MetricsObserver:
         state = dict(state, glob=g)
         if not self.starts:
             return state
-        firsts = np.asarray(self.first_index)
-        present = firsts >= 0
+        first_np = np.asarray(self.first_index)
+        present = first_np >= 0
         if not present.any():
             return state
-        starts_late = firsts[present].min() > 0  # samples before the first segment
+        starts_late = first_np[present].min() > 0  # samples before the first segment
         # The segment of sample j: the last present segment whose first sample is <= j
         # (-1 before the first); segments without samples are skipped.
         which = jnp.asarray(np.flatnonzero(present), jnp.int32)
-        opening = jnp.asarray(firsts[present], jnp.int32)
+        opening = jnp.asarray(first_np[present], jnp.int32)
         segment_of = lambda jj: (lambda pos: jnp.where(pos >= 0, which[jnp.maximum(pos, 0)], -1))(
             jnp.sum(jj[..., None] >= opening, axis=-1) - 1)
-        firsts = jnp.asarray(np.where(present, firsts, np.iinfo(np.int32).max), jnp.int32)
+        firsts = jnp.asarray(np.where(present, first_np, np.iinfo(np.int32).max), jnp.int32)
         lasts = jnp.asarray(np.where(present, self.last_index, -1), jnp.int32)
         j = s.j.astype(jnp.int32)
         ys = [s.z[q, 0] for q in range(n_b)]
@@ -265,20 +265,20 @@ class MetricsObserver:
         if static_j is not None:
             # One sample of a known segment (the last): its row is put back by static
             # slices, which XLA fuses into the fields' computation.
-            k = int(np.flatnonzero(present & (np.asarray(self.first_index) <= static_j))[-1]) \
-                if (present & (np.asarray(self.first_index) <= static_j)).any() else -1
-            if k < 0 or static_j > self.last_index[k]:
+            opened = np.flatnonzero(present & (first_np <= static_j))
+            if not opened.size or static_j > self.last_index[opened[-1]]:
                 return state
+            k = int(opened[-1])
             new = self._segment_update(c, ys[0], prevs[0], j[0], state["yfinal"][k],
-                                       jnp.asarray(static_j == self.first_index[k]))
+                                       jnp.asarray(static_j == first_np[k]))
             segs = jax.tree_util.tree_map(lambda buf, v: jnp.concatenate([buf[:k], v[None], buf[k + 1:]]), segs, new)
             return dict(state, seg=new, segs=segs)
+
         def unmasked(c, segs, k, opens):
             # A block inside segment k that can open it only at its first sample.
-            new = c
+            new, yfinal = c, state["yfinal"][k]
             for q in range(n_b):  # unrolled: see the class docstring
-                new = self._segment_update(new, ys[q], prevs[q], j[q], state["yfinal"][k],
-                                           opens if q == 0 else jnp.asarray(False))
+                new = self._segment_update(new, ys[q], prevs[q], j[q], yfinal, opens if q == 0 else jnp.asarray(False))
             return new, put(segs, k, new)
 
         if self._aligned(n_b):

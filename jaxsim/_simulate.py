@@ -495,9 +495,8 @@ class TrajectoryObserver:
                      "estimates", "noisy", "quantised"),
 )
 def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturbance, sensor, drive_only, *, n_steps,
-             save_every,
-             controller, contact_law, method, sample_every, checkpoint, batch_shape, observer, devices, lane_block,
-             anti_windup, friction, estimates, noisy, quantised):
+             save_every, controller, contact_law, method, sample_every, checkpoint, batch_shape, observer, devices,
+             lane_block, anti_windup, friction, estimates, noisy, quantised):
     size = math.prod(batch_shape)
     n_saved = n_steps // save_every
     t = jnp.arange(n_saved + 1, dtype=dt.dtype) * (save_every * dt)
@@ -508,8 +507,7 @@ def _run_jit(params, gains, reference, z0, dt, threshold, temperature, disturban
                   method=method, sample_every=sample_every, checkpoint=checkpoint, observer=observer,
                   anti_windup=anti_windup, friction=friction, estimates=estimates, noisy=noisy, quantised=quantised)
     loop = functools.partial(_loop, reference=reference, dt=dt, threshold=threshold, temperature=temperature,
-                             drive_only=drive_only,
-                             **static)
+                             drive_only=drive_only, **static)
 
     def to_minor(a, trailing=0):
         # (*batch, *trailing) -> (*trailing, size) ; unbatched leaves stay as they are.
@@ -579,8 +577,8 @@ def _signal_at(signal, t):
 
 
 def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, drive_only, n_steps, save_every,
-          controller,
-          contact_law, method, sample_every, checkpoint, observer, anti_windup, friction, estimates, noisy, quantised):
+          controller, contact_law, method, sample_every, checkpoint, observer, anti_windup, friction, estimates, noisy,
+          quantised):
     """The closed loop for one block of lanes (z0 (8, lanes) or (8,)): the observer's lane outputs."""
     step = INTEGRATORS[method]
     anti_drive = controller in ANTI_DRIVE_CONTROLLERS

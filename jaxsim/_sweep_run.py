@@ -120,7 +120,8 @@ _SHARED = ("switched", "drive_only")
 
 
 def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _Static:
-    return _Static("switched" if controller in _SHARED else controller, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
+    program = "switched" if controller in _SHARED else controller
+    return _Static(program, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
                    None if spec.controller_period is None else float(spec.controller_period),
                    float(spec.divergence_threshold), int(spec.metrics_every), float(spec.settling_threshold),
                    segment_starts(spec), trajectories_every, spec.anti_windup)
