@@ -4,7 +4,10 @@ The loss is the mean RMSE of the default scenario over the gain sweep; its gradi
 taken with respect to all gains by reverse mode (``jax.value_and_grad``) through the 20 000
 RK4 steps. Without checkpointing, reverse mode stores the residuals of every step;
 ``simulate(checkpoint=True)`` stores the carry of O(sqrt(steps)) segments and recomputes
-each segment's steps in the backward pass (about one more forward pass of work).
+each segment's steps in the backward pass (about one more forward pass of work). "grad,
+adjoint" is the same value and gradient through ``evaluate(metrics=["rmse"],
+gradient="adjoint")``: the hand-written adjoint of ``jaxsim._adjoint`` (checkpoints every
+~sqrt(steps) steps, each step's transpose written out), the tuning losses' default.
 
 Memory is XLA's own account of the compiled program (``compiled.memory_analysis()``:
 temporary buffers, plus arguments and outputs), read without running it, so configurations
@@ -17,7 +20,8 @@ the temporaries stay below ``--max-temp-gib`` (default 6 GiB).
 
 ``--streamed`` measures the tuning loss instead (``jaxsim.tuning.make_loss``: the mean
 RMSE over a batch of plants, streamed through the run by ``jaxsim.evaluate``, no stored
-trajectory) and its value-and-gradient with respect to the nine log-gains, by reverse mode
+trajectory) and its value-and-gradient with respect to the nine log-gains: by the
+hand-written adjoint (``gradient="adjoint"``, the tuners' default), by JAX's reverse mode
 (with and without checkpointing) and by forward mode (nine tangents), at batches 16, 256
 and 4096: run time over the forward run's, and compile times.
 """
@@ -31,9 +35,9 @@ import jax
 from bench_roofline import loop_kernels
 
 FULL = dict(time_batches=[256, 1024], t_final=C.T_FINAL, memory_horizons=[1.0, 5.0, 20.0], memory_batches=[64, 4096],
-            repeats=3, kinds=["forward", "grad, no checkpoint", "grad, checkpoint"])
+            repeats=3, kinds=["forward", "grad, adjoint", "grad, no checkpoint", "grad, checkpoint"])
 SMOKE = dict(time_batches=[2], t_final=0.02, memory_horizons=[0.02], memory_batches=[], repeats=1,
-             kinds=["forward", "grad, checkpoint"])
+             kinds=["forward", "grad, adjoint", "grad, checkpoint"])
 
 
 def _memory(compiled) -> dict:
@@ -48,13 +52,29 @@ def _memory(compiled) -> dict:
 def _fn(kind: str, t_final: float):
     if kind == "forward":
         return C.forward_fn(t_final=t_final)
+    if kind == "grad, adjoint":
+        return _adjoint_value_and_grad(t_final)
     return C.value_and_grad_fn(t_final=t_final, checkpoint=(kind == "grad, checkpoint"))
 
 
+def _adjoint_value_and_grad(t_final: float):
+    """The same mean RMSE and gradient through ``evaluate(gradient="adjoint")`` (jaxsim._adjoint)."""
+    import jax.numpy as jnp
+
+    from jaxsim import evaluate
+
+    def f(params, gains):
+        rmse = evaluate(params, gains, metrics=["rmse"], gradient="adjoint", t_final=t_final, dt=C.DT,
+                        save_every=C.SAVE_EVERY)["rmse"]
+        return jnp.mean(rmse)
+
+    return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)
+
+
 STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=1,
-                kinds=["forward", "reverse", "reverse, checkpoint", "forward mode"])
+                kinds=["forward", "reverse, adjoint", "reverse", "reverse, checkpoint", "forward mode"])
 STREAMED_SMOKE = dict(batches=[2], t_final=0.02, horizons=[0.02], horizon_batch=2, repeats=1,
-                      kinds=["forward", "reverse", "forward mode"])
+                      kinds=["forward", "reverse, adjoint", "reverse", "forward mode"])
 
 
 def _streamed_fn(kind: str, batch: int, t_final: float):
@@ -69,7 +89,11 @@ def _streamed_fn(kind: str, batch: int, t_final: float):
     p = Params.default()
     plants = dataclasses.replace(p, B=jnp.geomspace(2.5e-5, 4e-4, batch))
     gm = make_gain_map(Gains.default(), "all", "log")
-    loss = make_loss(plants, gain_map=gm, t_final=t_final, dt=C.DT, checkpoint=(kind == "reverse, checkpoint"))
+    # "reverse, adjoint": the hand-written adjoint (jaxsim._adjoint); the other kinds JAX's
+    # own derivatives of evaluate's loop, whose forward run is the unit.
+    gradient = "adjoint" if kind == "reverse, adjoint" else "autodiff"
+    loss = make_loss(plants, gain_map=gm, t_final=t_final, dt=C.DT, checkpoint=(kind == "reverse, checkpoint"),
+                     gradient=gradient)
     if kind == "forward":
         f = lambda th, pl: loss(th, pl)[0]
     else:
@@ -108,7 +132,8 @@ def streamed(args) -> dict:
             C.say(rows[-1])
     md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
           "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
-          "float64, dt = 1 ms. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
+          "float64, dt = 1 ms. reverse, adjoint: the hand-written adjoint (`gradient=\"adjoint\"`, the tuners' "
+          "default); reverse / reverse, checkpoint / forward mode: JAX's own derivatives. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
           "over_forward: run time over the forward run's at the same batch and horizon; compile_s: "
           "lowering and compiling the jitted function (wall).\n\n"
           + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "cpu_s", "cpu_over_forward",

@@ -101,15 +101,24 @@ def summarize(out: Path) -> str:
                      ratio is not None and ratio >= 3,
                      f"RK4 tableau, dt = 1 ms, batch {big}; adaptive Tsit5 at matched accuracy: "
                      f"{_fmt(dx['summary'].get('matched_ratio'), '.2f')}x"))
-    if tp:
-        g = [x for x in tp["rows"] if x["kind"] == "forward+grad" and x["batch"] == big and x["dtype"] == "float64"]
-        ratio = g[0].get("grad_over_forward") if g else None
-        extra = ""
+    if tp or gr:
+        # The hand-written adjoint (bench_gradient's "grad, adjoint") where it was measured;
+        # JAX's own reverse mode (bench_throughput, checkpoint=True) beside it.
+        g = [x for x in tp["rows"] if x["kind"] == "forward+grad" and x["batch"] == big
+             and x["dtype"] == "float64"] if tp else []
+        autodiff = g[0].get("grad_over_forward") if g else None
+        ratios = gr["summary"]["grad_over_forward"] if gr else {}
+        ratio = ratios.get("grad, adjoint", autodiff)
+        how = []
+        if "grad, adjoint" in ratios:
+            how.append(f"the hand-written adjoint (evaluate(gradient='adjoint')), batch {gr['summary']['batch']}")
         if gr:
-            extra = "; bench_gradient: " + ", ".join(f"{k} " + (f"{v:.2f}x" if v is not None else "not run (memory)") for k, v in
-                                                      gr["summary"]["grad_over_forward"].items() if k != "forward")
+            how.append("bench_gradient: " + ", ".join(f"{k} " + (f"{v:.2f}x" if v is not None else "not run (memory)")
+                                                      for k, v in ratios.items() if k != "forward"))
+        if autodiff is not None:
+            how.append(f"bench_throughput, JAX's reverse mode with checkpoint=True, batch {big}: {autodiff:.2f}x")
         rows.append(("value-and-grad time / forward time", "<= 4x", _fmt(ratio, ".2f") + "x",
-                     ratio is not None and ratio <= 4, f"batch {big}, checkpoint=True{extra}"))
+                     ratio is not None and ratio <= 4, "; ".join(how)))
     if cp:
         for kind in ("forward", "forward+grad"):
             c = [r["compile_s"] for r in cp["rows"] if r["kind"] == kind]

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._adjoint import ADJOINT_METRICS, AdjointObserver, unsupported
 from ._metrics import STEP_FIELDS
 from ._modes import GAP
 from ._signals import paper_reference
@@ -90,6 +91,9 @@ def segment_tables(n_samples: int, h: float, starts: Sequence[float], dtype) -> 
             last_index[k] = idx[-1]
     return {"segment": seg, "first": first, "last": last, "last_index": last_index}
 
+
+GRADIENTS = ("autodiff", "adjoint")
+"""The ``gradient`` options of ``evaluate``."""
 
 # Sample-runs (saved samples x runs) from which evaluate folds blocks of 8 samples
 # instead of 4 (see MetricsObserver): 1024 runs of 20 s at dt = 1 ms are 2.0e7.
@@ -460,6 +464,7 @@ def evaluate(
     segment_starts: Optional[Sequence[float]] = None,
     settling_threshold: float = 0.02,
     voltage_limit: float = float("inf"),
+    gradient: str = "autodiff",
     **simulate_options: Any,
 ) -> dict:
     """The metrics of every run, streamed through the simulation: ``summarize`` without the trajectory.
@@ -481,6 +486,11 @@ def evaluate(
             one). Needed explicitly only when the reference's leaves are traced.
         settling_threshold: the settling band, a fraction of each step, in (0, 1).
         voltage_limit: V_lim of ``voltage_excess_ms`` [V] (default inf: no excess).
+        gradient: how reverse mode differentiates the run: ``"autodiff"`` (default: JAX's
+            own derivatives of the loop, every metric and option) or ``"adjoint"`` (the
+            hand-written adjoint of ``jaxsim._adjoint``: several times cheaper gain
+            gradients, for ``metrics`` among ``rmse`` and ``diverged`` and the options that
+            module covers; reverse mode only, since ``jax.jvp`` cannot pass through it).
         **simulate_options: any option of ``simulate`` (t_final, dt, controller, method,
             save_every, controller_period, contact_law, checkpoint, mode_temperature, x0,
             controller_state0, divergence_threshold).
@@ -491,6 +501,8 @@ def evaluate(
     Raises:
         ValueError: for unknown metric names or invalid options, before any tracing.
     """
+    if gradient not in GRADIENTS:
+        raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
     if not (0.0 < float(settling_threshold) < 1.0):
         raise ValueError(f"settling_threshold must be in (0, 1) (a fraction of the step), got {settling_threshold!r}")
     if reference is None:
@@ -510,6 +522,8 @@ def evaluate(
             raise ValueError(f"unknown metric(s) {unknown}; available: {names}")
     opts = setup.options
     n_samples = opts["n_steps"] // opts["save_every"] + 1
+    if gradient == "adjoint":
+        return _evaluate_adjoint(setup, metrics, n_samples)
     dtype = setup.dtype
     h = np.asarray(opts["save_every"], dtype) * np.asarray(setup.dt, dtype)
     tab = segment_tables(n_samples, h, starts, dtype)
@@ -524,4 +538,35 @@ def evaluate(
     return {k: out[k] for k in (names if metrics is None else metrics)}
 
 
-__all__ = ["evaluate", "MetricsObserver", "segment_tables"]
+def adjoint_unsupported(params, gains, reference=None, **simulate_options) -> Optional[str]:
+    """What of these ``simulate`` options ``evaluate(gradient="adjoint")`` does not cover (None: all).
+
+    The same validation as ``evaluate`` (a ValueError for invalid options), nothing traced.
+    """
+    if reference is None:
+        with jax.ensure_compile_time_eval():
+            reference = paper_reference(dtype=jnp.result_type(params.m))
+    return _unsupported(prepare(params, gains, reference, **simulate_options))
+
+
+def _unsupported(setup) -> Optional[str]:
+    temperature, sensor = setup.arrays[6], setup.arrays[8]
+    return unsupported(setup.options, sensor=sensor, temperature=temperature)
+
+
+def _evaluate_adjoint(setup, metrics, n_samples) -> dict:
+    """``evaluate``'s RMSE through ``jaxsim._adjoint.tracking_sse``."""
+    if metrics is None or not set(metrics) <= set(ADJOINT_METRICS):
+        raise ValueError(f"gradient='adjoint' computes the metrics {ADJOINT_METRICS} only; pass metrics= a "
+                         f"subset of them (got {'all' if metrics is None else list(metrics)})")
+    why = _unsupported(setup)
+    if why is not None:
+        raise ValueError(f"gradient='adjoint' does not cover {why}; use gradient='autodiff'")
+    out = run(setup, AdjointObserver())
+    bad = out["diverged"]
+    rmse = jnp.sqrt(out["sse"] / n_samples)
+    got = {"rmse": jnp.where(bad, jnp.asarray(jnp.nan, rmse.dtype), rmse), "diverged": bad}
+    return {k: got[k] for k in metrics}
+
+
+__all__ = ["adjoint_unsupported", "evaluate", "GRADIENTS", "MetricsObserver", "segment_tables"]

@@ -607,6 +607,12 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
 
         g_in = dataclasses.replace(g_in, kp=remap(g_in.kp), ki=remap(g_in.ki), kd=remap(g_in.kd))
 
+    if getattr(observer, "adjoint", False):
+        # evaluate(gradient="adjoint"): the loop with a hand-written backward pass (_adjoint).
+        return observer.run(p_in, g_in, z0, d_in, reference=reference, dt=dt, threshold=threshold,
+                            drive_only=drive_only, n_steps=n_steps, save_every=save_every, controller=controller,
+                            anti_windup=anti_windup, friction=friction, estimates=estimates)
+
     def noise_at(k):
         # The sensor's standard normal draws of step(s) k, (2, [B,] lanes); None if noiseless.
         return step_noise(s_in.seed, k, z0.dtype) if noisy else None

@@ -41,6 +41,7 @@ computed differentiably in the gains.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any, Callable, NamedTuple, Optional
@@ -54,7 +55,8 @@ from ._margins import margin_penalty, margin_plants, mode_margins
 from ._metrics import cvar
 from ._params import Gains, Params
 from ._signals import paper_reference
-from ._evaluate import evaluate
+from ._adjoint import ADJOINT_METRICS
+from ._evaluate import adjoint_unsupported, evaluate
 from ._simulate import DEFAULT_T_FINAL, Trajectory, simulate
 from ._summary import summarize
 
@@ -83,6 +85,7 @@ GAIN_NAMES = ("kp", "ki", "kd")
 RISKS = ("mean", "cvar", "max")
 PARAMETERIZATIONS = ("log", "relative")
 GRADIENT_MODES = ("reverse", "forward")
+LOSS_GRADIENTS = ("auto", "adjoint", "autodiff")
 GRADIENT_FREE_METHODS = ("nelder-mead", "random", "cma-es")
 
 
@@ -352,6 +355,7 @@ def make_loss(
     min_phase_margin: float = 30.0,
     max_sensitivity: float = 2.0,
     margin_params: Optional[Params] = None,
+    gradient: str = "auto",
     **sim_kwargs: Any,
 ) -> Callable:
     """The closed-loop loss as a pure function, ready for ``jax.grad`` / ``jax.jit``.
@@ -381,6 +385,12 @@ def make_loss(
             (default ``params``; a batch is reduced to its nominal plant, the median of
             each batched leaf, ``jaxsim.tuning.nominal_params``). Fixed when the loss is
             built: a ``params`` passed to the loss later does not move it.
+        gradient: how reverse mode differentiates the runs: ``"adjoint"`` (the
+            hand-written adjoint of ``evaluate(gradient="adjoint")``, several times cheaper;
+            for a loss of RMSE alone, no overshoot, effort or voltage term, and the options
+            it covers, ``jaxsim._adjoint``), ``"autodiff"`` (JAX's own derivatives) or
+            ``"auto"`` (default: the adjoint wherever it applies). Forward mode
+            (``value_and_grad_fn(mode="forward")``) always uses JAX's derivatives.
         **sim_kwargs: passed to ``simulate`` (t_final, dt, controller, checkpoint,
             mode_temperature, save_every, contact_law, x0, ...). The loss streams its
             metrics through the run (``jaxsim.evaluate``): no trajectory is stored.
@@ -409,9 +419,24 @@ def make_loss(
     stream = dict(metrics=LOSS_METRICS, segment_starts=(),
                   voltage_limit=math.inf if voltage_limit is None else float(voltage_limit))
 
-    def loss(arg, params=params):
+    if gradient not in LOSS_GRADIENTS:
+        raise ValueError(f"gradient must be one of {LOSS_GRADIENTS}, got {gradient!r}")
+    rmse_only = not (overshoot_weight or effort_weight or voltage_weight)
+    if gradient == "adjoint" and not rmse_only:
+        raise ValueError("gradient='adjoint' needs a loss of RMSE alone (overshoot_weight, effort_weight and "
+                         "voltage_weight 0); use gradient='auto' or 'autodiff'")
+
+    def metrics_of(params, gains, use):
+        if use == "auto":
+            use = "adjoint" if rmse_only and adjoint_unsupported(params, gains, reference, **sim_kwargs) is None \
+                else "autodiff"
+        if use == "adjoint":
+            return evaluate(params, gains, reference, metrics=ADJOINT_METRICS, gradient="adjoint", **sim_kwargs)
+        return evaluate(params, gains, reference, **stream, **sim_kwargs)
+
+    def loss(arg, params=params, _use=gradient):
         gains = gain_map.to_gains(arg) if gain_map is not None else arg
-        metrics = evaluate(params, gains, reference, **stream, **sim_kwargs)
+        metrics = metrics_of(params, gains, _use)
         terms = per_plant_loss(metrics, horizon=horizon, **penalties)
         value = _aggregate(terms.loss, risk, cvar_alpha)
         if plants is not None:
@@ -422,6 +447,8 @@ def make_loss(
                                    margin_penalty=pen)
         return value, terms
 
+    # JAX's own derivatives, for forward mode (jax.jvp cannot pass through the adjoint).
+    loss.autodiff = functools.partial(loss, _use="autodiff")
     return loss
 
 
@@ -443,8 +470,10 @@ def value_and_grad_fn(loss: Callable, mode: str = "reverse") -> Callable:
     if mode == "reverse":
         return jax.value_and_grad(loss, has_aux=True)
 
+    autodiff = getattr(loss, "autodiff", loss)  # make_loss's loss: its JAX-derivative twin
+
     def forward(theta, params):
-        f = lambda th: loss(th, params)
+        f = lambda th: autodiff(th, params)
         basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
         # The primal does not depend on the tangent, so vmap keeps it unbatched (out_axes None).
         value, tangents, terms = jax.vmap(

@@ -1,0 +1,532 @@
+"""The tracking error's sum of squares with a hand-written adjoint: cheap gain gradients.
+
+``evaluate(..., metrics=["rmse"], gradient="adjoint")`` runs the closed loop through
+``tracking_sse``, a ``jax.custom_vjp`` whose backward pass is written here instead of
+being derived by JAX:
+
+* the forward pass is the closed loop of ``simulate`` (the same operations, RK4 only),
+  summing (theta1 - r)^2 over the saved samples and storing the state at the start of
+  every segment of about sqrt(n_steps) steps: memory O(sqrt(T) batch);
+* the backward pass walks the segments from the last: it recomputes a segment's states
+  from its checkpoint, then steps the adjoint lambda back through it with the transposed
+  RK4 step (``_step_vjp``), whose vector-field transpose (``_field_vjp``) is written as
+  elementwise formulas; the gains' cotangents are summed per lane in the loop and over
+  the lanes once, after it.
+
+Why: JAX's own reverse pass of the loop stores and reloads dozens of residual arrays per
+step, and XLA's CPU backend runs it as ~94 kernels per step against the forward step's
+16 (benchmarks/results/bench_gradient.md); the hand-written step is one recomputation of
+the four stages and four elementwise transposes (benchmarks/bench_gradient.py
+--streamed measures both).
+
+Exactness: the transposes are those of the forward operations (the hard mode switch, the
+clip at +-V_max and the clamp's switch are constant where they are differentiable, and
+their boundaries have measure zero), so the gradient is ``jax.vjp``'s of the plain loop to
+rounding; tests/test_adjoint.py checks it (and central differences where nothing
+switches). Only the gains (kp, ki, kd, N, Tt) and the initial state get the fast path;
+when the loss is also differentiated with respect to the plant parameters, the reference
+or the disturbance, each step's transpose is taken by ``jax.vjp`` instead (right, not
+fast).
+
+What it covers (``unsupported`` names what it does not): the switched and drive-only
+controllers (also the sweeps' drive-only flag), RK4, the hard mode switch, the linear
+contact law, a continuous controller, the clamp and back-calculation anti-windup,
+friction, any reference and load-torque disturbance, the controller's own backlash
+estimate (``Gains.B_hat``); no sensor model. Everything is elementwise, lanes on the minor
+axis, as in ``jaxsim._simulate``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.custom_derivatives import SymbolicZero
+
+from . import _trig
+from ._control import backlash_hat, controller_output
+from ._modes import mesh_deflections, mode_from_deflection
+from ._plant import plant_rhs
+
+ADJOINT_METRICS = ("rmse", "diverged")
+"""The metrics ``evaluate(gradient="adjoint")`` returns."""
+
+# The Gains fields the controllers of this module read (the others' cotangents are 0).
+_GAIN_GRADS = ("kp", "ki", "kd", "N", "Tt")
+
+
+def unsupported(options: dict, *, sensor, temperature) -> Optional[str]:
+    """Why the hand-written adjoint cannot run these ``simulate`` options (None if it can)."""
+    checks = [
+        (options["controller"] in ("switched", "drive_only"), f"controller={options['controller']!r}"),
+        (options["method"] == "rk4", f"method={options['method']!r}"),
+        (options["contact_law"] == "linear", f"contact_law={options['contact_law']!r}"),
+        (options["sample_every"] is None, "controller_period (a sampled controller)"),
+        (temperature is None, "mode_temperature (the smoothed switch)"),
+        (sensor is None, "a sensor model"),
+    ]
+    missing = [what for ok, what in checks if not ok]
+    return ", ".join(missing) if missing else None
+
+
+class Context(NamedTuple):
+    """The static options of one adjoint loop (hashable)."""
+
+    n_steps: int
+    save_every: int
+    controller: str
+    anti_windup: str
+    friction: bool
+    piecewise: bool
+    d_piecewise: bool
+    has_disturbance: bool
+    has_flag: bool
+    estimates: bool  # the controller detects its mode with its own B_hat (Gains.B_hat)
+
+
+def _signal_value(signal, t):
+    from ._simulate import _signal_at  # _simulate imports this module
+
+    return _signal_at(signal, t)
+
+
+class _Inputs(NamedTuple):
+    """The arrays the loop reads besides the gains, the plant and the initial state."""
+
+    dt: jax.Array
+    threshold: jax.Array
+    reference: object
+    disturbance: object
+    drive_only: object
+
+
+class _Step(NamedTuple):
+    """What step k reads of the reference, computed for every step before the loops.
+
+    A loop carries the current step's record and takes the next one (backward: the
+    previous one) as its scanned input, so the step reads plain loop-carried scalars:
+    an index into a table, or the reference's own arithmetic, read inside the step is fused
+    into every stage's kernels and LLVM no longer vectorises them (the note on one_step in
+    ``jaxsim._simulate._loop``; measured here with the table read inside the step: the
+    forward pass 1.5-2x slower).
+    """
+
+    k: jax.Array  # the step index
+    r: jax.Array  # ref_from(t_k): the sample's reference, and a staircase's over the step
+    r_half: Any  # a smooth reference at t_k + dt / 2 (None for a staircase)
+    r_end: Any  # a smooth reference at t_k + dt (None for a staircase)
+
+
+def _ref_from(ctx, reference, dt, t_k):
+    # As _simulate._loop's ref_from: a staircase is held at its step-midpoint value.
+    return reference(t_k + 0.5 * dt) if ctx.piecewise else reference(t_k)
+
+
+class _Schedule(NamedTuple):
+    """Step records by segment, (segments, steps per segment) each; see ``_Step``."""
+
+    first: _Step  # (segments,): each segment's first step
+    last: _Step  # (segments,): each segment's last step
+    following: _Step  # (segments, per): the step after each step
+    preceding: _Step  # (segments, per): the step before each step (step 0's: itself, unused)
+    r_final: jax.Array  # the reference of the last sample (t_final)
+    exact: bool  # the segments hold exactly n_steps steps (else the last is partly masked)
+
+
+def _schedule(ctx, aux: _Inputs) -> _Schedule:
+    per, n_seg = _segments(ctx.n_steps)
+    total = per * n_seg
+    k = jnp.arange(total + 1)
+    t = k * aux.dt
+    r = jax.vmap(lambda tk: _ref_from(ctx, aux.reference, aux.dt, tk))(t)
+    r_half = r_end = None
+    if not ctx.piecewise:
+        r_half = jax.vmap(aux.reference)(t + 0.5 * aux.dt)
+        r_end = jax.vmap(aux.reference)(t + aux.dt)
+    rec = _Step(k, r, r_half, r_end)
+    tab = lambda f: jax.tree_util.tree_map(lambda a: f(a).reshape((n_seg, per) + a.shape[1:]), rec)
+    current = tab(lambda a: a[:total])
+    return _Schedule(first=jax.tree_util.tree_map(lambda a: a[:, 0], current),
+                     last=jax.tree_util.tree_map(lambda a: a[:, -1], current),
+                     following=tab(lambda a: a[1:]),
+                     preceding=tab(lambda a: jnp.concatenate([a[:1], a[:total - 1]])),
+                     r_final=_ref_from(ctx, aux.reference, aux.dt, ctx.n_steps * aux.dt),
+                     exact=total == ctx.n_steps)
+
+
+def _field(ctx, z, t, r, d_step, P, G, aux: _Inputs):
+    """The closed loop's dz/dt at (t, z) with reference r: _simulate._loop's closed_loop for these options."""
+    p, u, dq, dxf, _ = controller_output(z, r, P, G, controller=ctx.controller, anti_windup=ctx.anti_windup,
+                                         estimates=ctx.estimates)
+    if ctx.estimates:  # the plant's own mode: the controller's is its estimate
+        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], P)
+        p = mode_from_deflection(r3, r4)
+    if ctx.has_flag:
+        u = jnp.stack([u[0], jnp.where(aux.drive_only, jnp.zeros_like(u[1]), u[1])])
+    d = None
+    if ctx.has_disturbance:
+        d = d_step if ctx.d_piecewise else _signal_value(aux.disturbance, t)
+    dx = plant_rhs(z[:6], u, p, P, anti_drive_connected=ctx.controller == "switched", friction=ctx.friction,
+                   disturbance=d)
+    if ctx.has_flag:
+        dx = jnp.concatenate([dx[:5], jnp.where(aux.drive_only, jnp.zeros_like(dx[5:]), dx[5:])])
+    return jnp.concatenate([dx, dq[None], dxf[None]])
+
+
+def _stage_inputs(ctx, s: _Step, aux: _Inputs):
+    """Times, references and the staircase disturbance of step s's four RK4 stages."""
+    t_k = s.k * aux.dt
+    half = 0.5 * aux.dt
+    times = (t_k, t_k + half, t_k + half, t_k + aux.dt)
+    refs = (s.r,) * 4 if ctx.piecewise else (s.r, s.r_half, s.r_half, s.r_end)
+    d_step = None
+    if ctx.has_disturbance and ctx.d_piecewise:
+        d_step = _signal_value(aux.disturbance, t_k + half)
+    return times, refs, d_step
+
+
+def _stages(ctx, z, s: _Step, P, G, aux: _Inputs):
+    """RK4 from z over step s (``_integrate.rk4_step``'s operations): (z_new, the stage states)."""
+    (t1, t2, t3, t4), (r1, r2, r3, r4), d = _stage_inputs(ctx, s, aux)
+    h = aux.dt
+    half = 0.5 * h
+    k1 = _field(ctx, z, t1, r1, d, P, G, aux)
+    y2 = z + half * k1
+    k2 = _field(ctx, y2, t2, r2, d, P, G, aux)
+    y3 = z + half * k2
+    k3 = _field(ctx, y3, t3, r3, d, P, G, aux)
+    y4 = z + h * k3
+    k4 = _field(ctx, y4, t4, r4, d, P, G, aux)
+    return z + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4), (z, y2, y3, y4)
+
+
+def _step(ctx, z, bad, s: _Step, P, G, aux: _Inputs):
+    """Step s.k -> s.k + 1 of the closed loop and the divergence flag (_simulate._loop's one_step)."""
+    z_new = _stages(ctx, z, s, P, G, aux)[0]
+    bad_new = bad | jnp.any(~(jnp.abs(z_new) < aux.threshold), axis=0)
+    return jnp.where(bad_new, z, z_new), bad_new
+
+
+def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs):
+    """Transpose of the field's Jacobian at z applied to the cotangent v (8, lanes).
+
+    Returns ``(z_bar, (kp_bar, ki_bar, kd_bar), N_bar, Tt_bar)``: the state cotangent
+    (8, lanes) and the gains' per lane ((3, lanes) mode-first; N and Tt (lanes)). Each line
+    transposes one line of ``_control.controller_output`` / ``_plant.plant_rhs``.
+    """
+    th1, w1, thp, wp, i_d, i_a, q, xf = z
+    v0, v1, v2, v3, v4, v5, v6, v7 = v
+    zero = jnp.zeros_like(th1)
+    switched = ctx.controller == "switched"
+    # Forward quantities.
+    inv_r2 = 1.0 / P.r2
+    n = P.r1 * inv_r2
+    r3 = n * th1 - thp
+    r4 = r3 + P.B * inv_r2
+    pos = r3 >= 0
+    contact = pos | (r4 <= 0)  # the plant's mode: the mesh torque acts
+    if ctx.estimates:  # the controller's mode, from its own backlash estimate
+        r4 = r3 + backlash_hat(P, G) * inv_r2
+    neg = ~pos & (r4 <= 0)
+    gap = ~pos & ~neg
+    e = r - th1
+    derivative = G.N * (e - xf)
+    kp, ki, kd = G.kp, G.ki, G.kd
+    pid0 = kp[0] * e + ki[0] * q + kd[0] * derivative
+    if switched:
+        pid2 = kp[2] * e + ki[2] * q + kd[2] * derivative
+        v_d_cmd = jnp.where(neg, pid2, pid0)
+    else:
+        v_d_cmd = pid0
+    # Plant: dw1 = torque1 / inertia, dwp = torque_p / J_p, di_d, di_a.
+    inertia = P.m * P.l**2 + P.J_B + P.J_s
+    a = v1 * (1.0 / inertia)
+    b = v3 * (1.0 / P.J_p)
+    c = v4 * (1.0 / P.L_d)
+    d = v5 * (1.0 / P.L_a) if switched else zero
+    if ctx.has_flag:
+        d = jnp.where(aux.drive_only, zero, d)
+    tau_bar = jnp.where(contact, b * (1.0 / n) - a, zero)  # tau2: -tau2 on the pendulum, +tau2/n on the pinion
+    r3_bar = tau_bar * (P.K * P.r1 * P.r2)  # r4 = r3 + B / r2
+    r3dot_bar = tau_bar * (P.C * P.r1 * P.r2)
+    th1_bar = a * (P.m * P.g * P.l) * _trig.cos(th1) + n * r3_bar
+    w1_bar = v0 + n * r3dot_bar - d * P.K1a
+    wp_bar = v2 - r3dot_bar - c * P.K1d
+    if ctx.friction:
+        w1_bar = w1_bar - a * _friction_slope(w1, P.b1, P.Tc1, P.omega_c)
+        wp_bar = wp_bar - b * _friction_slope(wp, P.bp, P.Tcp, P.omega_c)
+    id_bar = b * P.K2d - c * P.R_d
+    ia_bar = a * P.K2a - d * P.R_a
+    # Saturation (lax.clamp's transpose: the cotangent passes strictly inside the limits).
+    inside_d = (v_d_cmd > -P.V_max_d) & (v_d_cmd < P.V_max_d)
+    v_d_bar = c  # cotangent of the applied drive voltage
+    e_bar = G.N * v7
+    xf_bar = -G.N * v7
+    N_bar = v7 * (e - xf)
+    Tt_bar = zero
+    cmd_bar = zero  # cotangent of v_d_cmd other than through the clip
+    ki_drive_bar = zero
+    if ctx.anti_windup == "clamp":
+        clamped = (jnp.abs(v_d_cmd) > P.V_max_d) & (e * v_d_cmd > 0)
+        e_bar = e_bar + jnp.where(clamped, zero, v6)
+    else:  # back-calculation: dq = e + (V_d - V_d_cmd) / (ki_drive Tt)
+        ki_drive = jnp.where(neg, ki[2], ki[0]) if switched else ki[0]
+        inv = 1.0 / (ki_drive * G.Tt)
+        v_d = jnp.clip(v_d_cmd, -P.V_max_d, P.V_max_d)
+        e_bar = e_bar + v6
+        v_d_bar = v_d_bar + v6 * inv
+        cmd_bar = -v6 * inv
+        w = -(v6 * (v_d - v_d_cmd)) * inv * inv  # cotangent of ki_drive Tt
+        ki_drive_bar = w * G.Tt
+        Tt_bar = w * ki_drive
+    cmd_bar = cmd_bar + jnp.where(inside_d, v_d_bar, zero)
+    if switched:
+        p0 = jnp.where(neg, zero, cmd_bar)
+        p2 = jnp.where(neg, cmd_bar, zero)
+        v_a_cmd = jnp.where(gap, kp[1] * e + ki[1] * q + kd[1] * derivative, zero)
+        inside_a = (v_a_cmd > -P.V_max_a) & (v_a_cmd < P.V_max_a)
+        p1 = jnp.where(gap & inside_a, d, zero)
+        pid_bar = jnp.stack([p0, p1, p2])
+        kpe = kp[0] * p0 + kp[1] * p1 + kp[2] * p2
+        kiq = ki[0] * p0 + ki[1] * p1 + ki[2] * p2
+        kdd = kd[0] * p0 + kd[1] * p1 + kd[2] * p2
+        ki_of_drive = jnp.stack([jnp.where(neg, zero, ki_drive_bar), zero, jnp.where(neg, ki_drive_bar, zero)])
+    else:
+        pid_bar = jnp.stack([cmd_bar, zero, zero])
+        kpe, kiq, kdd = kp[0] * cmd_bar, ki[0] * cmd_bar, kd[0] * cmd_bar
+        ki_of_drive = jnp.stack([ki_drive_bar, zero, zero])
+    e_bar = e_bar + kpe + G.N * kdd
+    q_bar = kiq
+    xf_bar = xf_bar - G.N * kdd
+    N_bar = N_bar + kdd * (e - xf)
+    th1_bar = th1_bar - e_bar
+    z_bar = jnp.stack([th1_bar, w1_bar, -r3_bar, wp_bar, id_bar, ia_bar, q_bar, xf_bar])
+    gains_bar = (pid_bar * e, pid_bar * q + ki_of_drive, pid_bar * derivative)
+    return z_bar, gains_bar, N_bar, Tt_bar
+
+
+def _friction_slope(omega, viscous, coulomb, omega_c):
+    """d/d omega of ``friction_torque``: b + Tc (1 - tanh^2(omega / omega_c)) / omega_c."""
+    inv = 1.0 / omega_c
+    th = jnp.tanh(omega * inv)
+    return viscous + coulomb * ((1.0 - th * th) * inv)
+
+
+def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs):
+    """The transposed RK4 step: (lambda_k, the step's gain cotangents) from lambda_{k+1}."""
+    _, refs, _ = _stage_inputs(ctx, s, aux)
+    _, ys = _stages(ctx, z, s, P, G, aux)
+    h = aux.dt
+    half = 0.5 * h
+    # z_new = z + (h / 6) (k1 + 2 (k2 + k3) + k4), k_i = f(y_i), y2 = z + h/2 k1,
+    # y3 = z + h/2 k2, y4 = z + h k3: the stage cotangents from the last stage back.
+    sixth = h / 6.0
+    third = 2.0 * sixth
+    b4 = _field_vjp(ctx, ys[3], refs[3], P, G, sixth * lam, aux)
+    b3 = _field_vjp(ctx, ys[2], refs[2], P, G, third * lam + h * b4[0], aux)
+    b2 = _field_vjp(ctx, ys[1], refs[1], P, G, third * lam + half * b3[0], aux)
+    b1 = _field_vjp(ctx, ys[0], refs[0], P, G, sixth * lam + half * b2[0], aux)
+    parts = (b1, b2, b3, b4)
+    lam_prev = lam + b1[0] + b2[0] + b3[0] + b4[0]
+    gains = tuple(sum(p[1][i] for p in parts) for i in range(3))
+    return lam_prev, gains, sum(p[2] for p in parts), sum(p[3] for p in parts)
+
+
+def _segments(n_steps: int) -> tuple[int, int]:
+    """(steps per segment, segments), each about sqrt(n_steps): the checkpoint layout.
+
+    A divisor of n_steps near its square root when there is one (20 000 steps: 160
+    segments of 125), so that no step is masked; otherwise ceil(sqrt(n)) steps per
+    segment, the last one partly masked.
+    """
+    root = math.isqrt(n_steps)
+    divisor = max(d for d in range(1, root + 1) if n_steps % d == 0)
+    per = divisor if 2 * divisor >= root else root + (root * root < n_steps)
+    return per, -(-n_steps // per)
+
+
+def _sample_weight(ctx, k):
+    """1 where step k starts a saved sample, else 0 (static 1 when every step is saved)."""
+    if ctx.save_every == 1:
+        return None
+    return (k % ctx.save_every == 0)
+
+
+def _forward(ctx, G, P, z0, aux: _Inputs):
+    """(sse, bad, checkpoints (segments, 8, lanes), checkpoint flags, final state)."""
+    sched = _schedule(ctx, aux)
+
+    def body(carry, s_next):
+        z, bad, sse, s = carry
+        e = z[0] - s.r
+        w = _sample_weight(ctx, s.k)
+        sse_new = sse + (e * e if w is None else jnp.where(w, e * e, jnp.zeros_like(e)))
+        z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
+        if not sched.exact:
+            live = s.k < ctx.n_steps
+            z_new, bad_new, sse_new = (jnp.where(live, a, b) for a, b in ((z_new, z), (bad_new, bad), (sse_new, sse)))
+        return (z_new, bad_new, sse_new, s_next), None
+
+    def segment(carry, following):
+        out, _ = jax.lax.scan(body, carry, following)
+        return out, (carry[0], carry[1])
+
+    first = jax.tree_util.tree_map(lambda a: a[0], sched.first)
+    carry0 = (z0, jnp.zeros(z0.shape[1:], bool), jnp.zeros_like(z0[0]), first)
+    (z, bad, sse, _), (zs, bads) = jax.lax.scan(segment, carry0, sched.following)
+    e = z[0] - sched.r_final  # the last sample, t_final
+    return sse + e * e, bad, zs, bads, z
+
+
+def _sum_to(acc, like):
+    """A per-lane accumulator summed over the lanes a shared leaf does not have."""
+    acc = jnp.asarray(acc)
+    like = jnp.asarray(like)
+    if acc.ndim > like.ndim:
+        acc = jnp.sum(acc, axis=-1)
+    return jnp.broadcast_to(acc, like.shape).astype(like.dtype)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def tracking_sse(ctx: Context, G, P, z0, aux: _Inputs):
+    """Per lane: sum over the saved samples of (theta1 - r)^2 [rad^2], and the divergence flag.
+
+    Args:
+        ctx: ``Context`` (static).
+        G, P: ``Gains`` (mode-first, lanes last) and ``Params`` of one block of lanes.
+        z0: (8, lanes) initial closed-loop state.
+        aux: ``_Inputs``.
+
+    Returns:
+        ``(sse, diverged)``, each (lanes,).
+    """
+    sse, bad, _, _, _ = _forward(ctx, G, P, z0, aux)
+    return sse, bad
+
+
+def _tracking_sse_fwd(ctx, G, P, z0, aux):
+    perturbed = lambda tree: any(x.perturbed for x in jax.tree_util.tree_leaves(tree))
+    if perturbed(aux):
+        raise ValueError("gradient='adjoint' differentiates with respect to the gains, the plant parameters and "
+                         "the initial state; for derivatives with respect to the reference, the disturbance or "
+                         "dt use gradient='autodiff'")
+    general = perturbed(P)
+    # The gains that are differentiated: only their cotangents are accumulated.
+    wanted = {name: () for name in _GAIN_GRADS if getattr(G, name).perturbed}
+    unwrap = lambda tree: jax.tree_util.tree_map(lambda x: x.value, tree)
+    G, P, z0, aux = unwrap(G), unwrap(P), unwrap(z0), unwrap(aux)
+    sse, bad, zs, bads, z = _forward(ctx, G, P, z0, aux)
+    res = dict(G=G, P=P, aux=aux, zs=zs, bads=bads, z=z, wanted=wanted)  # wanted: static, in the structure
+    if general:  # carried in the residuals' structure, which is static
+        res["general"] = ()
+    return (sse, bad), res
+
+
+def _tracking_sse_bwd(ctx, res, cotangents):
+    general = "general" in res
+    G, P, aux, zs, bads, z_final = (res[k] for k in ("G", "P", "aux", "zs", "bads", "z"))
+    wanted = tuple(res["wanted"])
+    g_sse = cotangents[0]
+    if isinstance(g_sse, SymbolicZero):
+        g_sse = jnp.zeros_like(z_final[0])
+    sched = _schedule(ctx, aux)
+    e_last = z_final[0] - sched.r_final
+    lam = jnp.zeros_like(z_final).at[0].set(2.0 * e_last * g_sse)
+    lanes = z_final.shape[1:]
+    if general:
+        # Every input perturbed: each step's transpose by jax.vjp (right, not fast).
+        acc0 = jax.tree_util.tree_map(jnp.zeros_like, (G, P))
+    else:
+        acc0 = {name: jnp.zeros(((3,) if name in ("kp", "ki", "kd") else ()) + lanes, z_final.dtype)
+                for name in wanted}
+
+    def back(carry, inp):
+        lam, acc, s = carry
+        z, bad_before, bad_after, s_prev = inp
+        e = z[0] - s.r
+        w = _sample_weight(ctx, s.k)
+        if general:
+            _, vjp = jax.vjp(lambda z_, G_, P_: _step(ctx, z_, bad_before, s, P_, G_, aux)[0], z, G, P)
+            lam_prev, dG, dP = vjp(lam)
+            step_acc = (dG, dP)
+        else:
+            lam_step, (kp_bar, ki_bar, kd_bar), n_bar, tt_bar = _step_vjp(ctx, z, s, lam, P, G, aux)
+            lam_prev = jnp.where(bad_after, lam, lam_step)
+            got = dict(kp=kp_bar, ki=ki_bar, kd=kd_bar, N=n_bar, Tt=tt_bar)
+            step_acc = {name: jnp.where(bad_after, jnp.zeros_like(got[name]), got[name]) for name in wanted}
+        inject = 2.0 * e * g_sse
+        if w is not None:
+            inject = jnp.where(w, inject, jnp.zeros_like(inject))
+        lam_prev = lam_prev.at[0].add(inject)
+        if not sched.exact:
+            live = s.k < ctx.n_steps
+            lam_prev = jnp.where(live, lam_prev, lam)
+            step_acc = jax.tree_util.tree_map(lambda a: jnp.where(live, a, jnp.zeros_like(a)), step_acc)
+        return (lam_prev, jax.tree_util.tree_map(jnp.add, acc, step_acc), s_prev), None
+
+    def segment(carry, inp):
+        z0, bad0, first, last, following, preceding = inp
+
+        def replay(state, s_next):
+            z, bad, s = state
+            z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
+            return (z_new, bad_new, s_next), (z, bad, bad_new)
+
+        _, (zz, before, after) = jax.lax.scan(replay, (z0, bad0, first), following)
+        (lam, acc, _), _ = jax.lax.scan(back, carry + (last,), (zz, before, after, preceding), reverse=True)
+        return (lam, acc), None
+
+    (lam, acc), _ = jax.lax.scan(segment, (lam, acc0), (zs, bads, sched.first, sched.last, sched.following,
+                                                         sched.preceding), reverse=True)
+    if general:
+        dG, dP = acc
+        return dG, dP, lam, _zeros(aux)
+    dG = dataclasses.replace(_zeros(G), **{name: _sum_to(acc[name], getattr(G, name)) for name in wanted})
+    return dG, _zeros(P), lam, _zeros(aux)
+
+
+def _zeros(tree):
+    """Zero cotangents of a pytree (float0 for its integer and boolean leaves)."""
+    def zero(a):
+        a = jnp.asarray(a)
+        return jnp.zeros_like(a) if jnp.issubdtype(a.dtype, jnp.inexact) else np.zeros(a.shape, jax.dtypes.float0)
+
+    return jax.tree_util.tree_map(zero, tree)
+
+
+tracking_sse.defvjp(_tracking_sse_fwd, _tracking_sse_bwd, symbolic_zeros=True)
+
+
+def plain_sse(ctx, G, P, z0, aux):
+    """``tracking_sse`` with JAX's own derivatives: the reference the tests hold the adjoint to."""
+    sse, bad, _, _, _ = _forward(ctx, G, P, z0, aux)
+    return sse, bad
+
+
+@dataclasses.dataclass(frozen=True)
+class AdjointObserver:
+    """Replaces ``simulate``'s loop by ``tracking_sse``: the observer of ``evaluate(gradient="adjoint")``."""
+
+    adjoint = True
+
+    def run(self, p_in, g_in, z0, d_in, *, reference, dt, threshold, drive_only, n_steps, save_every, controller,
+            anti_windup, friction, estimates):
+        """(sse, diverged) of one block of lanes, as the ``finish`` of an observer returns them."""
+        ctx = Context(n_steps=n_steps, save_every=save_every, controller=controller, anti_windup=anti_windup,
+                      friction=friction, piecewise=bool(reference.piecewise_constant),
+                      d_piecewise=d_in is not None and bool(d_in.piecewise_constant),
+                      has_disturbance=d_in is not None, has_flag=drive_only is not None, estimates=estimates)
+        aux = _Inputs(dt=dt, threshold=threshold, reference=reference, disturbance=d_in, drive_only=drive_only)
+        sse, bad = tracking_sse(ctx, g_in, p_in, z0, aux)
+        return dict(sse=sse, diverged=bad)
+
+    def assemble(self, lanes, t, ref, batch_shape):
+        return {k: v.reshape(batch_shape) for k, v in lanes.items()} if batch_shape else lanes
+
+
+__all__ = ["ADJOINT_METRICS", "AdjointObserver", "Context", "plain_sse", "tracking_sse", "unsupported"]
