@@ -33,8 +33,10 @@ HERE = Path(__file__).resolve().parent
 FULL = dict(batch=4096, t_final=20.0, repeats=5, numba_runs=16, numba_prange_runs=256,
             scaling=[1024, 4096, 16384, 65536], scaling_t_final=5.0, blocks=[256, 512, 1024, 2048, 4096],
             block_batch=8192, block_t_final=5.0)
-SMOKE = dict(batch=32, t_final=0.02, repeats=1, numba_runs=2, numba_prange_runs=4, scaling=[32, 64],
-             scaling_t_final=0.02, blocks=[16, 32], block_batch=64, block_t_final=0.02)
+# The smoke run checks that every configuration runs and gives the default path's bits:
+# one size per sweep is enough (each is a compile).
+SMOKE = dict(batch=32, t_final=0.02, repeats=1, numba_runs=2, numba_prange_runs=4, scaling=[32],
+             scaling_t_final=0.02, blocks=[16], block_batch=64, block_t_final=0.02)
 
 
 def measure(cfg: dict, what: str) -> dict:

@@ -60,11 +60,15 @@ def test_layout_pads_to_lane_multiples():
 
 def test_gradients_through_the_sharded_path():
     params = dataclasses.replace(P, B=jnp.linspace(1e-4, 2e-3, 40))
-    loss = lambda kp, dev: jnp.mean(jaxsim.evaluate(params, dataclasses.replace(G, kp=kp), t_final=0.5,
-                                                    metrics=["rmse"], devices=dev)["rmse"])
+    loss = lambda kp, dev, how: jnp.mean(jaxsim.evaluate(params, dataclasses.replace(G, kp=kp), t_final=0.5,
+                                                         metrics=["rmse"], devices=dev, gradient=how)["rmse"])
     # Each lane's arithmetic is the same; the gradient of a parameter the lanes share is a
-    # sum over lanes, which the shards add in another order: equal to rounding.
-    np.testing.assert_allclose(jax.grad(loss)(G.kp, None), jax.grad(loss)(G.kp, ONE), rtol=1e-14, atol=0)
+    # sum over lanes, which the shards add in another order: equal to rounding. The same
+    # for the hand-written adjoint, whose backward pass runs inside the shards.
+    grads = {(dev is None, how): jax.grad(loss)(G.kp, dev, how) for dev in (None, ONE) for how in ("autodiff", "adjoint")}
+    for how in ("autodiff", "adjoint"):
+        np.testing.assert_allclose(grads[True, how], grads[False, how], rtol=1e-14, atol=0)
+    np.testing.assert_allclose(grads[True, "adjoint"], grads[True, "autodiff"], rtol=1e-10, atol=0)
 
 
 def test_bad_options():
