@@ -446,8 +446,8 @@ def _tracking_sse_bwd(ctx, res, cotangents):
                 for name in wanted}
 
     def back(carry, inp):
-        lam, acc, s = carry
-        z, bad_before, bad_after, s_prev = inp
+        lam, acc, s, (z, bad_before, bad_after) = carry
+        s_prev, state_prev = inp
         e = z[0] - s.r
         w = _sample_weight(ctx, s.k)
         if general:
@@ -467,7 +467,7 @@ def _tracking_sse_bwd(ctx, res, cotangents):
             live = s.k < ctx.n_steps
             lam_prev = jnp.where(live, lam_prev, lam)
             step_acc = jax.tree_util.tree_map(lambda a: jnp.where(live, a, jnp.zeros_like(a)), step_acc)
-        return (lam_prev, jax.tree_util.tree_map(jnp.add, acc, step_acc), s_prev), None
+        return (lam_prev, jax.tree_util.tree_map(jnp.add, acc, step_acc), s_prev, state_prev), None
 
     def segment(carry, inp):
         z0, bad0, first, last, following, preceding = inp
@@ -477,8 +477,14 @@ def _tracking_sse_bwd(ctx, res, cotangents):
             z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
             return (z_new, bad_new, s_next), (z, bad, bad_new)
 
-        _, (zz, before, after) = jax.lax.scan(replay, (z0, bad0, first), following)
-        (lam, acc, _), _ = jax.lax.scan(back, carry + (last,), (zz, before, after, preceding), reverse=True)
+        _, states = jax.lax.scan(replay, (z0, bad0, first), following)
+        # Like the step records, the state of the step being transposed travels in the
+        # carry and the scanned input is the step before's: the step's kernels read loop
+        # buffers, not slices of the stored table.
+        last_state = jax.tree_util.tree_map(lambda a: a[-1], states)
+        preceding_states = jax.tree_util.tree_map(lambda a: jnp.concatenate([a[:1], a[:-1]]), states)
+        (lam, acc, _, _), _ = jax.lax.scan(back, carry + (last, last_state), (preceding, preceding_states),
+                                           reverse=True)
         return (lam, acc), None
 
     (lam, acc), _ = jax.lax.scan(segment, (lam, acc0), (zs, bads, sched.first, sched.last, sched.following,
