@@ -41,7 +41,6 @@ computed differentiably in the gains.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from typing import Any, Callable, NamedTuple, Optional
@@ -398,6 +397,7 @@ def make_loss(
     Returns:
         ``loss(arg, params=params) -> (scalar, LossTerms)``; ``params`` may be replaced by
         another batch of the same shapes without retracing a jitted caller.
+        ``loss.autodiff`` is the same loss with JAX's own derivatives (for forward mode).
     """
     if risk not in RISKS:
         raise ValueError(f"risk must be one of {RISKS}, got {risk!r}")
@@ -434,21 +434,25 @@ def make_loss(
             return evaluate(params, gains, reference, metrics=ADJOINT_METRICS, gradient="adjoint", **sim_kwargs)
         return evaluate(params, gains, reference, **stream, **sim_kwargs)
 
-    def loss(arg, params=params, _use=gradient):
-        gains = gain_map.to_gains(arg) if gain_map is not None else arg
-        metrics = metrics_of(params, gains, _use)
-        terms = per_plant_loss(metrics, horizon=horizon, **penalties)
-        value = _aggregate(terms.loss, risk, cvar_alpha)
-        if plants is not None:
-            m = mode_margins(plants, gains)
-            pen = margin_penalty(m, min_phase_margin, max_sensitivity)
-            value = value + margin_weight * pen
-            terms = terms._replace(phase_margin=m.phase_margin, sensitivity_peak=m.sensitivity_peak,
-                                   margin_penalty=pen)
-        return value, terms
+    def build(use):
+        def loss(arg, params=params):
+            gains = gain_map.to_gains(arg) if gain_map is not None else arg
+            terms = per_plant_loss(metrics_of(params, gains, use), horizon=horizon, **penalties)
+            value = _aggregate(terms.loss, risk, cvar_alpha)
+            if plants is not None:
+                m = mode_margins(plants, gains)
+                pen = margin_penalty(m, min_phase_margin, max_sensitivity)
+                value = value + margin_weight * pen
+                terms = terms._replace(phase_margin=m.phase_margin, sensitivity_peak=m.sensitivity_peak,
+                                       margin_penalty=pen)
+            return value, terms
 
-    # JAX's own derivatives, for forward mode (jax.jvp cannot pass through the adjoint).
-    loss.autodiff = functools.partial(loss, _use="autodiff")
+        return loss
+
+    loss = build(gradient)
+    # The same loss with JAX's own derivatives, for forward mode (jax.jvp cannot pass
+    # through the adjoint's custom VJP): value_and_grad_fn(loss, "forward") uses it.
+    loss.autodiff = build("autodiff")
     return loss
 
 
