@@ -16,17 +16,20 @@ being derived by JAX:
 Why: JAX's own reverse pass of the loop stores and reloads dozens of residual arrays per
 step, and XLA's CPU backend runs it as ~94 kernels per step against the forward step's
 16 (benchmarks/results/bench_gradient.md); the hand-written step is one recomputation of
-the four stages and four elementwise transposes (benchmarks/bench_gradient.py
---streamed measures both).
+the four stages and four elementwise transposes, 28-37 kernels. Measured on a 2-core AMD
+EPYC (benchmarks/bench_gradient.py --streamed): the tuning loss's value-and-gradient costs
+3.7 forward runs at batch 16 and 256 and 5.3 at 4096, against 15-25 by JAX's reverse mode,
+and compiles in 2.0-3.5 s against 5-7 s.
 
 Exactness: the transposes are those of the forward operations (the hard mode switch, the
 clip at +-V_max and the clamp's switch are constant where they are differentiable, and
 their boundaries have measure zero), so the gradient is ``jax.vjp``'s of the plain loop to
 rounding; tests/test_adjoint.py checks it (and central differences where nothing
 switches). Only the gains (kp, ki, kd, N, Tt) and the initial state get the fast path;
-when the loss is also differentiated with respect to the plant parameters, the reference
-or the disturbance, each step's transpose is taken by ``jax.vjp`` instead (right, not
-fast).
+when the loss is also differentiated with respect to the plant parameters, each step's
+transpose is taken by ``jax.vjp`` instead (right, not fast). Derivatives with respect to
+the reference, the disturbance or dt are refused with a ValueError (``gradient="autodiff"``
+gives them).
 
 What it covers (``unsupported`` names what it does not): the switched and drive-only
 controllers (also the sweeps' drive-only flag), RK4, the hard mode switch, the linear
@@ -351,7 +354,7 @@ def _segments(n_steps: int) -> tuple[int, int]:
 
 
 def _sample_weight(ctx, k):
-    """1 where step k starts a saved sample, else 0 (static 1 when every step is saved)."""
+    """Whether step k starts a saved sample (None, static, when every step is saved)."""
     if ctx.save_every == 1:
         return None
     return (k % ctx.save_every == 0)
@@ -508,12 +511,6 @@ def _zeros(tree):
 tracking_sse.defvjp(_tracking_sse_fwd, _tracking_sse_bwd, symbolic_zeros=True)
 
 
-def plain_sse(ctx, G, P, z0, aux):
-    """``tracking_sse`` with JAX's own derivatives: the reference the tests hold the adjoint to."""
-    sse, bad, _, _, _ = _forward(ctx, G, P, z0, aux)
-    return sse, bad
-
-
 @dataclasses.dataclass(frozen=True)
 class AdjointObserver:
     """Replaces ``simulate``'s loop by ``tracking_sse``: the observer of ``evaluate(gradient="adjoint")``."""
@@ -535,4 +532,4 @@ class AdjointObserver:
         return {k: v.reshape(batch_shape) for k, v in lanes.items()} if batch_shape else lanes
 
 
-__all__ = ["ADJOINT_METRICS", "AdjointObserver", "Context", "plain_sse", "tracking_sse", "unsupported"]
+__all__ = ["ADJOINT_METRICS", "AdjointObserver", "Context", "tracking_sse", "unsupported"]
