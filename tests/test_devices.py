@@ -28,12 +28,13 @@ def test_tests_run_on_one_device_per_core():
     assert len(jax.devices()) == _devices.physical_cores()
 
 
-@pytest.mark.parametrize("n", [1, 16, 100])
+@pytest.mark.parametrize("n", [1, 100])
 def test_sharded_and_blocked_runs_equal_one_device_unblocked(n):
-    """Padded and unpadded batches, every lane block: the same bits as one device without
-    blocks, for the trajectory and for the streamed metrics. n = 1: one lane padded to 16;
-    16: one lane group, no padding; 100: padded to 112 over both shards and, with blocks
-    of 16, several blocks per shard (each case is its own compile, ~15 s)."""
+    """Padded batches, every lane block: the same bits as one device without blocks, for
+    the trajectory and for the streamed metrics. n = 1: one lane padded to 16; 100: padded
+    to 112 over both shards and, with blocks of 16, several blocks per shard (each case is
+    its own compile, ~10-15 s; an unpadded batch of 16 lanes is the default layout of many
+    other tests, test_sweep's two-device case among them)."""
     params = dataclasses.replace(P, B=jnp.linspace(0.0, 3e-3, n), K=jnp.linspace(7e5, 1.3e6, n))
     ref = jaxsim.paper_reference(t_reverse=0.5)
     kw = dict(t_final=1.0, save_every=5)
