@@ -689,7 +689,10 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
         zt = jnp.moveaxis(z, 1, 0)  # (8, B, *size): elementwise functions broadcast over B
         r_b = r.reshape(r.shape + lanes)
         k = j * save_every
-        noise = None if not noisy else noise_at(k)
+        noise = None
+        if noisy:  # (2, B, *seed lanes): a seed shared by every lane broadcasts over them
+            noise = noise_at(k)
+            noise = noise.reshape(noise.shape + (1,) * (zt.ndim - noise.ndim))
         p, u, _, _, _ = control(zt, r_b, noise)
         if estimates:
             p, _ = plant_mode(zt)

@@ -159,6 +159,16 @@ def test_noisy_runs_depend_only_on_their_seed():
     a, b = run([3, 5, 9]), run([9, 5, 3, 4])
     np.testing.assert_array_equal(a, b[[2, 1, 0]])
     assert np.abs(a[0] - a[1]).max() > 1e-6
+    # One seed shared by a batch of plants (it broadcasts over the lanes): each run is the
+    # unbatched run of its plant with that seed (to rounding: an unbatched run is another
+    # compiled program, 2e-12 rad apart after 2 s here).
+    plants = dataclasses.replace(P, B=np.asarray([1e-4, 3e-4]))
+    shared = Sensor(noise_theta1=1e-3, noise_theta_p=1e-3, seed=5)
+    both = simulate(plants, G, t_final=T, sensor=shared)
+    for i, b_i in enumerate((1e-4, 3e-4)):
+        one = simulate(dataclasses.replace(P, B=b_i), G, t_final=T, sensor=shared)
+        np.testing.assert_allclose(both.x[i], one.x, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(both.mode[i], one.mode)
 
 
 def test_fine_encoder_and_small_noise_converge_to_the_ideal_sensor(plain):
