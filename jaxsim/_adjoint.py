@@ -52,9 +52,8 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from . import _trig
-from ._control import backlash_hat, controller_output
-from ._modes import mesh_deflections, mode_from_deflection
-from ._plant import plant_rhs
+from ._control import backlash_hat
+from ._simulate import _signal_at, closed_loop_field
 
 ADJOINT_METRICS = ("rmse", "diverged")
 """The metrics ``evaluate(gradient="adjoint")`` returns."""
@@ -90,12 +89,6 @@ class Context(NamedTuple):
     has_disturbance: bool
     has_flag: bool
     estimates: bool  # the controller detects its mode with its own B_hat (Gains.B_hat)
-
-
-def _signal_value(signal, t):
-    from ._simulate import _signal_at  # _simulate imports this module
-
-    return _signal_at(signal, t)
 
 
 class _Inputs(NamedTuple):
@@ -163,22 +156,15 @@ def _schedule(ctx, aux: _Inputs) -> _Schedule:
 
 
 def _field(ctx, z, t, r, d_step, P, G, aux: _Inputs):
-    """The closed loop's dz/dt at (t, z) with reference r: _simulate._loop's closed_loop for these options."""
-    p, u, dq, dxf, _ = controller_output(z, r, P, G, controller=ctx.controller, anti_windup=ctx.anti_windup,
-                                         estimates=ctx.estimates)
-    if ctx.estimates:  # the plant's own mode: the controller's is its estimate
-        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], P)
-        p = mode_from_deflection(r3, r4)
-    if ctx.has_flag:
-        u = jnp.stack([u[0], jnp.where(aux.drive_only, jnp.zeros_like(u[1]), u[1])])
-    d = None
-    if ctx.has_disturbance:
-        d = d_step if ctx.d_piecewise else _signal_value(aux.disturbance, t)
-    dx = plant_rhs(z[:6], u, p, P, anti_drive_connected=ctx.controller == "switched", friction=ctx.friction,
-                   disturbance=d)
-    if ctx.has_flag:
-        dx = jnp.concatenate([dx[:5], jnp.where(aux.drive_only, jnp.zeros_like(dx[5:]), dx[5:])])
-    return jnp.concatenate([dx, dq[None], dxf[None]])
+    """The closed loop's dz/dt at (t, z) with reference r: ``_simulate.closed_loop_field``, the loop's own."""
+    def disturbance():
+        if not ctx.has_disturbance:
+            return None
+        return d_step if ctx.d_piecewise else _signal_at(aux.disturbance, t)
+
+    return closed_loop_field(z, r, disturbance, P, G, measured=None, controller=ctx.controller, contact_law="linear",
+                             temperature=None, anti_windup=ctx.anti_windup, friction=ctx.friction,
+                             estimates=ctx.estimates, drive_only=aux.drive_only if ctx.has_flag else None)[0]
 
 
 def _stage_inputs(ctx, s: _Step, aux: _Inputs):
@@ -189,7 +175,7 @@ def _stage_inputs(ctx, s: _Step, aux: _Inputs):
     refs = (s.r,) * 4 if ctx.piecewise else (s.r, s.r_half, s.r_half, s.r_end)
     d_step = None
     if ctx.has_disturbance and ctx.d_piecewise:
-        d_step = _signal_value(aux.disturbance, t_k + half)
+        d_step = _signal_at(aux.disturbance, t_k + half)
     return times, refs, d_step
 
 

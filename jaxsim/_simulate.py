@@ -576,6 +576,55 @@ def _signal_at(signal, t):
     return jax.vmap(lambda sig: sig(t), in_axes=(axes,), out_axes=-1)(signal)
 
 
+def control_law(z, r, p_in, g_in, *, measured, controller, temperature, anti_windup, estimates, drive_only):
+    """The controller at the closed-loop state z: ``(mode, voltages (2, ...), dq, dxf, weights)``.
+
+    ``_control.controller_output`` with the sweeps' drive-only flag applied (``drive_only``,
+    a boolean scalar or None: V_a = 0 where set).
+    """
+    p, u, dq, dxf, w = controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
+                                         anti_windup=anti_windup, measured=measured, estimates=estimates)
+    if drive_only is not None:
+        u = jnp.stack([u[0], jnp.where(drive_only, jnp.zeros_like(u[1]), u[1])])
+    return p, u, dq, dxf, w
+
+
+def mesh_mode(z, p_in, temperature):
+    """The plant's contact mode at z and its smoothed weights (None for the hard switch)."""
+    r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
+    return mode_from_deflection(r3, r4), None if temperature is None else mode_weights(r3, r4, temperature)
+
+
+def plant_field(z, u, p, w, d, p_in, *, contact_law, anti_drive, friction, drive_only):
+    """The plant's dx/dt (6, ...) under voltages u, with the drive-only flag's open anti-drive (d i_a = 0)."""
+    dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w,
+                   friction=friction, disturbance=d)
+    if drive_only is not None:
+        dx = jnp.concatenate([dx[:5], jnp.where(drive_only, jnp.zeros_like(dx[5:]), dx[5:])])
+    return dx
+
+
+def closed_loop_field(z, r, disturbance, p_in, g_in, *, measured, controller, contact_law, temperature, anti_windup,
+                      friction, estimates, drive_only):
+    """(dz/dt (8, ...), (mode, applied voltages)) of the continuous closed loop at z: the one field
+    that ``simulate``'s loop and ``jaxsim._adjoint`` integrate.
+
+    Args:
+        r: the reference acting [rad]; disturbance: a callable giving the load torque
+            [N m] (or None), called after the controller as the loop always has.
+        measured: the angles the controller sees (None: the plant's own).
+        The other options as ``simulate``'s (``drive_only``: its ``_drive_only`` flag).
+    """
+    p, u, dq, dxf, w = control_law(z, r, p_in, g_in, measured=measured, controller=controller,
+                                   temperature=temperature, anti_windup=anti_windup, estimates=estimates,
+                                   drive_only=drive_only)
+    if estimates:  # the plant's own mode: the controller's is its estimate
+        p, w = mesh_mode(z, p_in, temperature)
+    dx = plant_field(z, u, p, w, disturbance(), p_in, contact_law=contact_law,
+                     anti_drive=controller in ANTI_DRIVE_CONTROLLERS, friction=friction, drive_only=drive_only)
+    return jnp.concatenate([dx, dq[None], dxf[None]]), (p, u)
+
+
 def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, drive_only, n_steps, save_every,
           controller, contact_law, method, sample_every, checkpoint, observer, anti_windup, friction, estimates, noisy,
           quantised):
@@ -617,34 +666,28 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
         # The sensor's standard normal draws of step(s) k, (2, [B,] lanes); None if noiseless.
         return step_noise(s_in.seed, k, z0.dtype) if noisy else None
 
+    field = dict(controller=controller, contact_law=contact_law, temperature=temperature, anti_windup=anti_windup,
+                 friction=friction, estimates=estimates, drive_only=drive_only)
+
+    def measured_at(z, noise):
+        return None if s_in is None else measure(z[0], z[2], s_in, noise, noisy=noisy, quantised=quantised)
+
     def control(z, r, noise=None):
-        measured = None
-        if s_in is not None:
-            measured = measure(z[0], z[2], s_in, noise, noisy=noisy, quantised=quantised)
-        p, u, dq, dxf, w = controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
-                                             anti_windup=anti_windup, measured=measured, estimates=estimates)
-        if drive_only is not None:
-            u = jnp.stack([u[0], jnp.where(drive_only, jnp.zeros_like(u[1]), u[1])])
-        return p, u, dq, dxf, w
+        return control_law(z, r, p_in, g_in, measured=measured_at(z, noise), controller=controller,
+                           temperature=temperature, anti_windup=anti_windup, estimates=estimates,
+                           drive_only=drive_only)
 
     def plant_mode(z):
-        r3, _, r4 = mesh_deflections(z[0], z[1], z[2], z[3], p_in)
-        return mode_from_deflection(r3, r4), None if temperature is None else mode_weights(r3, r4, temperature)
+        return mesh_mode(z, p_in, temperature)
 
     def plant(z, u, p, w, d):
-        dx = plant_rhs(z[:6], u, p, p_in, contact_law=contact_law, anti_drive_connected=anti_drive, weights=w,
-                       friction=friction, disturbance=d)
-        if drive_only is not None:
-            dx = jnp.concatenate([dx[:5], jnp.where(drive_only, jnp.zeros_like(dx[5:]), dx[5:])])
-        return dx
+        return plant_field(z, u, p, w, d, p_in, contact_law=contact_law, anti_drive=anti_drive, friction=friction,
+                           drive_only=drive_only)
 
     def closed_loop(t, z, r_step, d_step, noise):
         """(dz/dt, (mode, applied voltages)) of the continuous closed loop at (t, z)."""
-        p, u, dq, dxf, w = control(z, r_step if piecewise else reference(t), noise)
-        if estimates:  # the plant's own mode: the controller's is its estimate
-            p, w = plant_mode(z)
-        dx = plant(z, u, p, w, disturbance_at(t, d_step))
-        return jnp.concatenate([dx, dq[None], dxf[None]]), (p, u)
+        return closed_loop_field(z, r_step if piecewise else reference(t), lambda: disturbance_at(t, d_step), p_in,
+                                 g_in, measured=measured_at(z, noise), **field)
 
     def plant_only(t, z, u, d_step):
         """(dz/dt, mode) with the voltages u held (sampled controller)."""
