@@ -53,7 +53,9 @@ from jax.custom_derivatives import SymbolicZero
 
 from . import _trig
 from ._control import backlash_hat
-from ._simulate import _signal_at, closed_loop_field
+from ._modes import mesh_deflections
+from ._plant import mesh_torque
+from ._simulate import _signal_at, closed_loop_field, control_law
 
 ADJOINT_METRICS = ("rmse", "diverged")
 """The metrics ``evaluate(gradient="adjoint")`` returns."""
@@ -89,6 +91,7 @@ class Context(NamedTuple):
     has_disturbance: bool
     has_flag: bool
     estimates: bool  # the controller detects its mode with its own B_hat (Gains.B_hat)
+    switch_times: bool = False  # add the switching times' sensitivity (``_switch_jump``)
 
 
 class _Inputs(NamedTuple):
@@ -201,7 +204,7 @@ def _step(ctx, z, bad, s: _Step, P, G, aux: _Inputs):
     return jnp.where(bad_new, z, z_new), bad_new
 
 
-def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs):
+def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs, r3_extra=None):
     """Transpose of the field's Jacobian at z applied to the cotangent v (8, lanes).
 
     Returns ``(z_bar, (kp_bar, ki_bar, kd_bar), N_bar, Tt_bar)``: the state cotangent
@@ -242,6 +245,8 @@ def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs):
         d = jnp.where(aux.drive_only, zero, d)
     tau_bar = jnp.where(contact, b * (1.0 / n) - a, zero)  # tau2: -tau2 on the pendulum, +tau2/n on the pinion
     r3_bar = tau_bar * (P.K * P.r1 * P.r2)  # r4 = r3 + B / r2
+    if r3_extra is not None:  # a cotangent of r3 from outside the field (``_switch_jump``)
+        r3_bar = r3_bar + r3_extra
     r3dot_bar = tau_bar * (P.C * P.r1 * P.r2)
     th1_bar = a * (P.m * P.g * P.l) * _trig.cos(th1) + n * r3_bar
     w1_bar = v0 + n * r3dot_bar - d * P.K1a
@@ -306,8 +311,145 @@ def _friction_slope(omega, viscous, coulomb, omega_c):
     return viscous + coulomb * ((1.0 - th * th) * inv)
 
 
-def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs):
-    """The transposed RK4 step: (lambda_k, the step's gain cotangents) from lambda_{k+1}."""
+class _Surface(NamedTuple):
+    """One switching surface of the mesh, g = r3 + offset = 0, and the modes on its sides.
+
+    ``above`` and ``below`` are the (controller's, plant's) mode indicators (w0, w1, w2),
+    0.0 or 1.0 each, just above (g > 0) and just below it; ``live`` whether it is a
+    surface of its own (a zero offset, or one equal to another's, is the same switch).
+    """
+
+    offset: Any  # [rad], per lane or shared
+    above: tuple
+    below: tuple
+    live: Any
+    contact_above: bool  # the boundary g = 0 belongs to the side above (r3 >= 0) or below (r4 <= 0)
+
+
+def _surfaces(ctx, P, G) -> list:
+    """The mesh's switching surfaces: r3 = 0 (positive contact | gap), r4 = 0 (gap | negative
+    contact) and, when the controller detects its mode with its own B_hat, r4_hat = 0.
+
+    Fixed for a run (they depend on B, B_hat and r2 only): computed once, before the loop.
+    """
+    inv_r2 = 1.0 / P.r2
+    o = P.B * inv_r2
+    o_hat = backlash_hat(P, G) * inv_r2 if ctx.estimates else o
+    like = jnp.zeros_like(o + o_hat)
+    one = jnp.ones_like(like)
+
+    def ind(pos, neg):
+        w0 = jnp.where(pos, one, like)
+        w2 = jnp.where(~jnp.asarray(pos) & neg, one, like)
+        return w0, one - w0 - w2, w2
+
+    yes, no = jnp.ones(like.shape, bool), jnp.zeros(like.shape, bool)
+    # At r3* = -c (just above: r3* + eps; just below: r3* - eps) a mode detector with offset
+    # q sees negative contact above where q - c < 0 and below where q - c <= 0.
+    out = [_Surface(offset=like, above=(ind(yes, no), ind(yes, no)),
+                    below=(ind(no, o_hat <= 0), ind(no, o <= 0)), live=yes, contact_above=True),
+           _Surface(offset=o, above=(ind(no, o_hat - o < 0), ind(no, no)), below=(ind(no, o_hat - o <= 0), ind(no, yes)),
+                    live=o > 0, contact_above=False)]
+    if ctx.estimates:
+        out.append(_Surface(offset=o_hat, above=(ind(no, no), ind(no, o - o_hat < 0)),
+                            below=(ind(no, yes), ind(no, o - o_hat <= 0)), live=(o_hat > 0) & (o_hat != o),
+                            contact_above=False))
+    return out
+
+
+# The state components in which the closed loop's field can jump at a mesh switch:
+# omega1, omega_p (the mesh damping), i_d, i_a (the voltages) and q (the integral rate).
+_JUMPING = (1, 3, 4, 5, 6)
+
+
+def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> tuple:
+    """The switching times' term of step k: coefficients c with lambda_k += grad(g) (c . lambda_{k+1}).
+
+    The fixed-step loop picks each stage's mode from its state, so its exact derivative
+    holds the switching times where the steps put them; the continuous loop's switching
+    time moves with the state. At a crossing of a surface g(x) = 0 at which the field jumps
+    from f- to f+, the flow's sensitivity jumps by the saltation matrix
+    I + (f+ - f-) grad(g)^T / (grad(g) . f-), so the adjoint gains
+    grad(g) ((f+ - f-) . lambda) / (grad(g) . f-).
+
+    The surfaces are the mesh's (``_surfaces``); each is g = n theta1 - theta_p + offset,
+    so grad(g) . f = r3dot = n omega1 - omega_p on both sides, and
+    (f+ - f-) / r3dot = (f_above - f_below) / |r3dot| whichever way it is crossed. A
+    crossing inside the step is located by linear interpolation of g between z_k and
+    z_{k+1}, f_above and f_below are the field at the crossing state with the modes of
+    either side, and lambda_{k+1} stands for lambda just after the switch: errors of order
+    dt. A crossing whose interpolated r3dot disagrees in sign with the step's change of g
+    (a graze) is left out. The clamp anti-windup's switches are not among the surfaces.
+
+    Computed by the segment's replay, which has z_k and z_{k+1} at hand, and stored with
+    its states: the transposed step then only takes c . lambda (computed inside the
+    transposed step, the crossings' arithmetic kept XLA from vectorising the kernel that
+    sums lambda_k: the backward pass 1.5-1.6x slower).
+
+    Returns:
+        ``c`` (5, lanes), a row per component of ``_JUMPING`` (one stored array: one store
+        kernel per replayed step rather than five).
+    """
+    inv_r2 = 1.0 / P.r2
+    n = P.r1 * inv_r2
+    r3_a = n * z[0] - z[2]
+    r3_b = n * z_next[0] - z_next[2]
+    zero = jnp.zeros_like(r3_a)
+    one = jnp.ones_like(r3_a)
+    total = [zero] * len(_JUMPING)
+    for surface in surfaces:
+        ga = r3_a + surface.offset
+        gb = r3_b + surface.offset
+        lo, hi = jnp.minimum(ga, gb), jnp.maximum(ga, gb)
+        crossed = (lo < 0) & (hi >= 0) if surface.contact_above else (lo <= 0) & (hi > 0)
+        step_change = gb - ga
+        alpha = ga / jnp.where(crossed, -step_change, one)
+        z_s = z + alpha * (z_next - z)
+        r_s = s.r if ctx.piecewise else s.r + alpha * (s.r_end - s.r)
+        rate = n * z_s[1] - z_s[3]
+        ok = surface.live & crossed & (rate * step_change > 0)
+        inv_rate = jnp.where(ok, 1.0 / jnp.where(ok, jnp.abs(rate), one), zero)
+        jump = _field_jump(ctx, z_s, r_s, surface.above, surface.below, P, G, aux)
+        total = [t + j * inv_rate for t, j in zip(total, jump)]
+    return jnp.stack(total)
+
+
+def _field_jump(ctx, z, r, first, second, P, G, aux: _Inputs) -> tuple:
+    """f1 - f2 at the state z in the components ``_JUMPING``: f1 the closed loop's field with
+    the (controller's, plant's) mode indicators ``first``, f2 with ``second``.
+
+    Only what depends on the modes can differ: the mesh torque tau2 (its damping term
+    acts in contact only) and the controller's applied voltages and integral rate; the
+    gravity, friction and disturbance torques and the filter cancel. Both come from the
+    loop's own functions with the modes forced (``_simulate.control_law``,
+    ``_plant.mesh_torque``); how they enter the field is plant_rhs's (tests/test_adjoint.py
+    checks the difference against the field's own, on either side of a surface).
+    """
+    def parts(modes):
+        w_ctrl, w_plant = modes
+        _, u, dq, _, _ = control_law(z, r, P, G, measured=None, controller=ctx.controller, temperature=None,
+                                     anti_windup=ctx.anti_windup, estimates=ctx.estimates,
+                                     drive_only=aux.drive_only if ctx.has_flag else None, weights=w_ctrl)
+        r3, r3dot, r4 = mesh_deflections(z[0], z[1], z[2], z[3], P)
+        return mesh_torque(r3, r3dot, r4, None, P, "linear", weights=w_plant), u, dq
+
+    tau_a, u_a, dq_a = parts(first)
+    tau_b, u_b, dq_b = parts(second)
+    n = P.r1 * (1.0 / P.r2)
+    inertia = P.m * P.l**2 + P.J_B + P.J_s
+    d_tau = tau_a - tau_b
+    # tau2 acts as -tau2 on the pendulum and +tau2 / n on the pinion (plant_rhs); the
+    # anti-drive's voltage is 0 in contact, for the drive-only controller and with the flag.
+    d_ia = (u_a[1] - u_b[1]) * (1.0 / P.L_a) if ctx.controller == "switched" else jnp.zeros_like(d_tau)
+    return (-d_tau * (1.0 / inertia), d_tau * (1.0 / (n * P.J_p)), (u_a[0] - u_b[0]) * (1.0 / P.L_d), d_ia,
+            dq_a - dq_b)
+
+
+def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs, salt=None):
+    """The transposed RK4 step: (lambda_k, the step's gain cotangents) from lambda_{k+1}.
+
+    ``salt``: the step's switch-time coefficients (``_saltation``), or None.
+    """
     _, refs, _ = _stage_inputs(ctx, s, aux)
     _, ys = _stages(ctx, z, s, P, G, aux)
     h = aux.dt
@@ -319,7 +461,10 @@ def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs):
     b4 = _field_vjp(ctx, ys[3], refs[3], P, G, sixth * lam, aux)
     b3 = _field_vjp(ctx, ys[2], refs[2], P, G, third * lam + h * b4[0], aux)
     b2 = _field_vjp(ctx, ys[1], refs[1], P, G, third * lam + half * b3[0], aux)
-    b1 = _field_vjp(ctx, ys[0], refs[0], P, G, sixth * lam + half * b2[0], aux)
+    # The switch-time term is a cotangent of r3 at z_k (grad(g) = grad(r3)): it enters with
+    # stage 1's own r3 cotangent, inside that stage's stacked z_bar.
+    jump = None if salt is None else sum(c * lam[i] for c, i in zip(salt, _JUMPING))
+    b1 = _field_vjp(ctx, ys[0], refs[0], P, G, sixth * lam + half * b2[0], aux, r3_extra=jump)
     parts = (b1, b2, b3, b4)
     lam_prev = lam + b1[0] + b2[0] + b3[0] + b4[0]
     gains = tuple(sum(p[1][i] for p in parts) for i in range(3))
@@ -405,6 +550,9 @@ def _tracking_sse_fwd(ctx, G, P, z0, aux):
                          "the initial state; for derivatives with respect to the reference, the disturbance or "
                          "dt use gradient='autodiff'")
     general = perturbed(P)
+    if general and ctx.switch_times:
+        raise ValueError("switch_times=True differentiates with respect to the gains and the initial state; the "
+                         "plant parameters move the switching surfaces themselves (pass switch_times=False)")
     # The gains that are differentiated: only their cotangents are accumulated.
     wanted = {name: () for name in _GAIN_GRADS if getattr(G, name).perturbed}
     unwrap = lambda tree: jax.tree_util.tree_map(lambda x: x.value, tree)
@@ -434,8 +582,10 @@ def _tracking_sse_bwd(ctx, res, cotangents):
         acc0 = {name: jnp.zeros(((3,) if name in ("kp", "ki", "kd") else ()) + lanes, z_final.dtype)
                 for name in wanted}
 
+    surfaces = _surfaces(ctx, P, G) if ctx.switch_times else None
+
     def back(carry, inp):
-        lam, acc, s, (z, bad_before, bad_after) = carry
+        lam, acc, s, (z, bad_before, bad_after, salt) = carry
         s_prev, state_prev = inp
         e = z[0] - s.r
         w = _sample_weight(ctx, s.k)
@@ -444,7 +594,7 @@ def _tracking_sse_bwd(ctx, res, cotangents):
             lam_prev, dG, dP = vjp(lam)
             step_acc = (dG, dP)
         else:
-            lam_step, (kp_bar, ki_bar, kd_bar), n_bar, tt_bar = _step_vjp(ctx, z, s, lam, P, G, aux)
+            lam_step, (kp_bar, ki_bar, kd_bar), n_bar, tt_bar = _step_vjp(ctx, z, s, lam, P, G, aux, salt)
             lam_prev = jnp.where(bad_after, lam, lam_step)
             got = dict(kp=kp_bar, ki=ki_bar, kd=kd_bar, N=n_bar, Tt=tt_bar)
             step_acc = {name: jnp.where(bad_after, jnp.zeros_like(got[name]), got[name]) for name in wanted}
@@ -464,7 +614,8 @@ def _tracking_sse_bwd(ctx, res, cotangents):
         def replay(state, s_next):
             z, bad, s = state
             z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
-            return (z_new, bad_new, s_next), (z, bad, bad_new)
+            salt = None if surfaces is None else _saltation(ctx, z, z_new, s, P, G, aux, surfaces)
+            return (z_new, bad_new, s_next), (z, bad, bad_new, salt)
 
         _, states = jax.lax.scan(replay, (z0, bad0, first), following)
         # Like the step records, the state of the step being transposed travels in the
@@ -502,6 +653,7 @@ class AdjointObserver:
     """Replaces ``simulate``'s loop by ``tracking_sse``: the observer of ``evaluate(gradient="adjoint")``."""
 
     adjoint = True
+    switch_times: bool = False
 
     def run(self, p_in, g_in, z0, d_in, *, reference, dt, threshold, drive_only, n_steps, save_every, controller,
             anti_windup, friction, estimates):
@@ -509,7 +661,8 @@ class AdjointObserver:
         ctx = Context(n_steps=n_steps, save_every=save_every, controller=controller, anti_windup=anti_windup,
                       friction=friction, piecewise=bool(reference.piecewise_constant),
                       d_piecewise=d_in is not None and bool(d_in.piecewise_constant),
-                      has_disturbance=d_in is not None, has_flag=drive_only is not None, estimates=estimates)
+                      has_disturbance=d_in is not None, has_flag=drive_only is not None, estimates=estimates,
+                      switch_times=self.switch_times)
         aux = _Inputs(dt=dt, threshold=threshold, reference=reference, disturbance=d_in, drive_only=drive_only)
         sse, bad = tracking_sse(ctx, g_in, p_in, z0, aux)
         return dict(sse=sse, diverged=bad)

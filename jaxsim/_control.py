@@ -103,7 +103,7 @@ def backlash_hat(params, gains):
 
 
 def controller_output(z, r, params, gains, *, controller: str, temperature=None, anti_windup: str = "clamp",
-                      measured=None, estimates: bool = False):
+                      measured=None, estimates: bool = False, weights=None):
     """Controller mode, applied voltages and controller-state rates for the closed-loop state ``z``.
 
     Args:
@@ -118,6 +118,9 @@ def controller_output(z, r, params, gains, *, controller: str, temperature=None,
         estimates: the controller detects its mode from the measured angles with B_hat
             (static; False: it uses the plant's mode, which is the same when the sensor is
             perfect and B_hat is the plant's B, computed once).
+        weights: mode indicators ``(w0, w1, w2)`` to use instead of the detected mode
+            (1.0 for one mode, 0.0 for the others: the controller on either side of a
+            switching surface, for ``jaxsim._adjoint``'s switch-time term).
 
     Returns:
         ``(p, u, dq, dxf, weights)``: the controller's mode (int32), (2, *batch) applied
@@ -130,7 +133,8 @@ def controller_output(z, r, params, gains, *, controller: str, temperature=None,
     if estimates:
         r4 = r3 + backlash_hat(params, gains) * (1.0 / params.r2)
     p = mode_from_deflection(r3, r4)
-    weights = None if temperature is None else mode_weights(r3, r4, temperature)
+    if weights is None and temperature is not None:
+        weights = mode_weights(r3, r4, temperature)
     e = r - theta1
     v_d_cmd, v_a_cmd = pid_commands(e, q, xf, p, gains.kp, gains.ki, gains.kd, gains.N, controller=controller,
                                     weights=weights)

@@ -465,6 +465,7 @@ def evaluate(
     settling_threshold: float = 0.02,
     voltage_limit: float = float("inf"),
     gradient: str = "autodiff",
+    switch_times: bool = False,
     **simulate_options: Any,
 ) -> dict:
     """The metrics of every run, streamed through the simulation: ``summarize`` without the trajectory.
@@ -491,6 +492,13 @@ def evaluate(
             hand-written adjoint of ``jaxsim._adjoint``: several times cheaper gain
             gradients, for ``metrics`` among ``rmse`` and ``diverged`` and the options that
             module covers; reverse mode only, since ``jax.jvp`` cannot pass through it).
+        switch_times: with ``gradient="adjoint"``, add to the gradient how the mesh's mode
+            switches move in time (the saltation term of ``jaxsim._adjoint._saltation``):
+            the gradient of the continuous-time loss rather than the exact derivative of
+            the fixed-step loop, whose switches sit on the step grid. On the 20 s paper run
+            it brings the back-calculation gradient from 1.02 % to 0.55 % of the
+            event-located truth (docs/tuning.md), for about 20 % more backward time.
+            Gains and initial state only (not the plant parameters).
         **simulate_options: any option of ``simulate`` (t_final, dt, controller, method,
             save_every, controller_period, contact_law, checkpoint, mode_temperature, x0,
             controller_state0, divergence_threshold).
@@ -503,6 +511,8 @@ def evaluate(
     """
     if gradient not in GRADIENTS:
         raise ValueError(f"gradient must be one of {GRADIENTS}, got {gradient!r}")
+    if switch_times and gradient != "adjoint":
+        raise ValueError("switch_times=True is a term of the hand-written adjoint: pass gradient='adjoint'")
     if not (0.0 < float(settling_threshold) < 1.0):
         raise ValueError(f"settling_threshold must be in (0, 1) (a fraction of the step), got {settling_threshold!r}")
     if reference is None:
@@ -523,7 +533,7 @@ def evaluate(
     opts = setup.options
     n_samples = opts["n_steps"] // opts["save_every"] + 1
     if gradient == "adjoint":
-        return _evaluate_adjoint(setup, metrics, n_samples)
+        return _evaluate_adjoint(setup, metrics, n_samples, switch_times)
     dtype = setup.dtype
     h = np.asarray(opts["save_every"], dtype) * np.asarray(setup.dt, dtype)
     tab = segment_tables(n_samples, h, starts, dtype)
@@ -554,7 +564,7 @@ def _unsupported(setup) -> Optional[str]:
     return unsupported(setup.options, sensor=sensor, temperature=temperature)
 
 
-def _evaluate_adjoint(setup, metrics, n_samples) -> dict:
+def _evaluate_adjoint(setup, metrics, n_samples, switch_times=False) -> dict:
     """``evaluate``'s RMSE through ``jaxsim._adjoint.tracking_sse``."""
     if metrics is None or not set(metrics) <= set(ADJOINT_METRICS):
         raise ValueError(f"gradient='adjoint' computes the metrics {ADJOINT_METRICS} only; pass metrics= a "
@@ -562,7 +572,7 @@ def _evaluate_adjoint(setup, metrics, n_samples) -> dict:
     why = _unsupported(setup)
     if why is not None:
         raise ValueError(f"gradient='adjoint' does not cover {why}; use gradient='autodiff'")
-    out = run(setup, AdjointObserver())
+    out = run(setup, AdjointObserver(switch_times=switch_times))
     bad = out["diverged"]
     rmse = jnp.sqrt(out["sse"] / n_samples)
     got = {"rmse": jnp.where(bad, jnp.asarray(jnp.nan, rmse.dtype), rmse), "diverged": bad}

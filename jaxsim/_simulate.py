@@ -576,14 +576,16 @@ def _signal_at(signal, t):
     return jax.vmap(lambda sig: sig(t), in_axes=(axes,), out_axes=-1)(signal)
 
 
-def control_law(z, r, p_in, g_in, *, measured, controller, temperature, anti_windup, estimates, drive_only):
+def control_law(z, r, p_in, g_in, *, measured, controller, temperature, anti_windup, estimates, drive_only,
+                weights=None):
     """The controller at the closed-loop state z: ``(mode, voltages (2, ...), dq, dxf, weights)``.
 
     ``_control.controller_output`` with the sweeps' drive-only flag applied (``drive_only``,
-    a boolean scalar or None: V_a = 0 where set).
+    a boolean scalar or None: V_a = 0 where set); ``weights`` as ``controller_output``'s.
     """
     p, u, dq, dxf, w = controller_output(z, r, p_in, g_in, controller=controller, temperature=temperature,
-                                         anti_windup=anti_windup, measured=measured, estimates=estimates)
+                                         anti_windup=anti_windup, measured=measured, estimates=estimates,
+                                         weights=weights)
     if drive_only is not None:
         u = jnp.stack([u[0], jnp.where(drive_only, jnp.zeros_like(u[1]), u[1])])
     return p, u, dq, dxf, w

@@ -355,6 +355,7 @@ def make_loss(
     max_sensitivity: float = 2.0,
     margin_params: Optional[Params] = None,
     gradient: str = "auto",
+    switch_times: bool = False,
     **sim_kwargs: Any,
 ) -> Callable:
     """The closed-loop loss as a pure function, ready for ``jax.grad`` / ``jax.jit``.
@@ -390,6 +391,11 @@ def make_loss(
             it covers, ``jaxsim._adjoint``), ``"autodiff"`` (JAX's own derivatives) or
             ``"auto"`` (default: the adjoint wherever it applies). Forward mode
             (``value_and_grad_fn(mode="forward")``) always uses JAX's derivatives.
+        switch_times: add the mode switches' timing to the adjoint's gradient
+            (``evaluate(switch_times=True)``): the gradient of the continuous-time loss,
+            within 0.55 % of the event-located truth on the 20 s paper run with
+            back-calculation (1.02 % without), about 20 % more backward time. Needs the
+            adjoint (an RMSE-only loss, the options it covers); reverse mode only.
         **sim_kwargs: passed to ``simulate`` (t_final, dt, controller, checkpoint,
             mode_temperature, save_every, contact_law, x0, ...). The loss streams its
             metrics through the run (``jaxsim.evaluate``): no trajectory is stored.
@@ -425,13 +431,19 @@ def make_loss(
     if gradient == "adjoint" and not rmse_only:
         raise ValueError("gradient='adjoint' needs a loss of RMSE alone (overshoot_weight, effort_weight and "
                          "voltage_weight 0); use gradient='auto' or 'autodiff'")
+    if switch_times and (gradient == "autodiff" or not rmse_only):
+        raise ValueError("switch_times=True is a term of the adjoint: it needs gradient='auto' or 'adjoint' and a "
+                         "loss of RMSE alone (overshoot_weight, effort_weight and voltage_weight 0)")
 
     def metrics_of(params, gains, use):
         if use == "auto":
-            use = "adjoint" if rmse_only and adjoint_unsupported(params, gains, reference, **sim_kwargs) is None \
-                else "autodiff"
+            why = adjoint_unsupported(params, gains, reference, **sim_kwargs) if rmse_only else "a penalty term"
+            if why is not None and switch_times:
+                raise ValueError(f"switch_times=True needs the adjoint, which does not cover {why}")
+            use = "adjoint" if why is None else "autodiff"
         if use == "adjoint":
-            return evaluate(params, gains, reference, metrics=ADJOINT_METRICS, gradient="adjoint", **sim_kwargs)
+            return evaluate(params, gains, reference, metrics=ADJOINT_METRICS, gradient="adjoint",
+                            switch_times=switch_times, **sim_kwargs)
         return evaluate(params, gains, reference, **stream, **sim_kwargs)
 
     def build(use):
@@ -450,6 +462,7 @@ def make_loss(
         return loss
 
     loss = build(gradient)
+    loss.switch_times = bool(switch_times)
     # The same loss with JAX's own derivatives, for forward mode (jax.jvp cannot pass
     # through the adjoint's custom VJP): value_and_grad_fn(loss, "forward") uses it.
     loss.autodiff = build("autodiff")
@@ -474,6 +487,8 @@ def value_and_grad_fn(loss: Callable, mode: str = "reverse") -> Callable:
     if mode == "reverse":
         return jax.value_and_grad(loss, has_aux=True)
 
+    if getattr(loss, "switch_times", False):
+        raise ValueError("forward mode has no switch-time term (make_loss(switch_times=True)); use mode='reverse'")
     autodiff = getattr(loss, "autodiff", loss)  # make_loss's loss: its JAX-derivative twin
 
     def forward(theta, params):
@@ -659,7 +674,8 @@ def _setup(params, gains0, reference, mask, parameterization, sim_kwargs):
 
 def _checked_loss(fn, params, gains0, reference, mask, parameterization, sim_kwargs, *, max_time, forward_time,
                   risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
-                  divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity, margin_params):
+                  divergence_penalty, verbose, margin_weight, min_phase_margin, max_sensitivity, margin_params,
+                  switch_times=False):
     """A loss-based tuner's shared set-up: its loss and budget options checked (before any
     tracing), then ``_setup`` and ``make_loss``. Returns (dtype, gains0, gain map, reference, loss)."""
     _check_loss_options(fn, risk, cvar_alpha, overshoot_weight, effort_weight, voltage_weight, voltage_limit,
@@ -670,7 +686,7 @@ def _checked_loss(fn, params, gains0, reference, mask, parameterization, sim_kwa
                      overshoot_weight=overshoot_weight, effort_weight=effort_weight, voltage_weight=voltage_weight,
                      voltage_limit=voltage_limit, divergence_penalty=divergence_penalty, margin_weight=margin_weight,
                      min_phase_margin=min_phase_margin, max_sensitivity=max_sensitivity,
-                     margin_params=margin_params, **sim_kwargs)
+                     margin_params=margin_params, switch_times=switch_times, **sim_kwargs)
     return dtype, gains0, gmap, reference, loss
 
 
@@ -806,6 +822,7 @@ def tune(
     mask: Any = "all",
     parameterization: str = "log",
     gradient: str = "reverse",
+    switch_times: bool = False,
     risk: str = "mean",
     cvar_alpha: float = 0.8,
     overshoot_weight: float = 0.0,
@@ -840,6 +857,8 @@ def tune(
         mask: free gains, see ``gain_mask`` (default all nine).
         parameterization: ``"log"`` or ``"relative"`` (see ``GainMap``).
         gradient: ``"reverse"`` (default) or ``"forward"`` (see ``value_and_grad_fn``).
+        switch_times: add the mode switches' timing to the reverse-mode gradient
+            (``make_loss(switch_times=True)``; the adjoint's options only).
         risk, cvar_alpha: aggregation over the plant batch (see ``make_loss``).
         overshoot_weight, effort_weight, voltage_weight, voltage_limit,
             divergence_penalty: see ``per_plant_loss``.
@@ -879,7 +898,7 @@ def tune(
         risk=risk, cvar_alpha=cvar_alpha, overshoot_weight=overshoot_weight, effort_weight=effort_weight,
         voltage_weight=voltage_weight, voltage_limit=voltage_limit, divergence_penalty=divergence_penalty,
         verbose=verbose, margin_weight=margin_weight, min_phase_margin=min_phase_margin,
-        max_sensitivity=max_sensitivity, margin_params=margin_params)
+        max_sensitivity=max_sensitivity, margin_params=margin_params, switch_times=switch_times)
     vg = value_and_grad_fn(loss, gradient)
     opt = optax.adam(learning_rate) if optimizer is None else optimizer
 
@@ -928,6 +947,7 @@ def tune_lbfgs(
     max_linesearch_steps: int = 20,
     gtol: float = 1e-9,
     mask: Any = "all",
+    switch_times: bool = False,
     risk: str = "mean",
     cvar_alpha: float = 0.8,
     overshoot_weight: float = 0.0,
@@ -959,7 +979,7 @@ def tune_lbfgs(
     every gain's sign), so the line search needs no projection.
 
     Args:
-        params, gains0, reference, mask, loss options, margin options, max_time,
+        params, gains0, reference, mask, switch_times, loss options, margin options, max_time,
             forward_time, verbose, callback, **sim_kwargs: as ``tune``. For long
             horizons pass ``checkpoint=True`` (reverse mode).
         steps: L-BFGS iterations (at most); each costs ``info["linesearch_steps"][k]``
@@ -987,7 +1007,7 @@ def tune_lbfgs(
         risk=risk, cvar_alpha=cvar_alpha, overshoot_weight=overshoot_weight, effort_weight=effort_weight,
         voltage_weight=voltage_weight, voltage_limit=voltage_limit, divergence_penalty=divergence_penalty,
         verbose=verbose, margin_weight=margin_weight, min_phase_margin=min_phase_margin,
-        max_sensitivity=max_sensitivity, margin_params=margin_params)
+        max_sensitivity=max_sensitivity, margin_params=margin_params, switch_times=switch_times)
     # initial_guess_strategy "one": try the full quasi-Newton step first (optax's advice for L-BFGS).
     opt = optax.lbfgs(memory_size=memory_size, linesearch=optax.scale_by_zoom_linesearch(
         max_linesearch_steps=max_linesearch_steps, initial_guess_strategy="one"))

@@ -133,6 +133,52 @@ def test_tuning_loss_uses_the_adjoint_and_forward_mode_its_twin():
     assert _rel(got["reverse"][1], got["forward"][1]) < 1e-10
 
 
+@pytest.mark.parametrize("case", ["back_calculation", "clamp_flag", "drive_only", "estimates"])
+def test_field_jump_is_the_fields_difference_across_each_surface(case):
+    """The switch-time term's field jump (_adjoint._field_jump, written from the loop's
+    controller and mesh-torque functions with the modes forced) equals the closed-loop
+    field's own difference between states just above and just below each mesh surface
+    (theta_p moved by 1e-12 rad): in the five components that jump, and 0 in the others."""
+    from jaxsim import _adjoint
+
+    rng = np.random.default_rng(7)
+    lanes = 64
+    controller = "drive_only" if case == "drive_only" else "switched"
+    anti_windup = "clamp" if case == "clamp_flag" else "back_calculation"
+    p = dataclasses.replace(Params.default(), B=jnp.asarray(rng.uniform(1e-4, 1e-3, lanes)), Tc1=0.02, b1=0.01)
+    g = Gains.default()
+    if case == "estimates":  # the controller's own B_hat, above and below the plant's B
+        g = dataclasses.replace(g, B_hat=p.B * jnp.asarray(rng.choice([0.5, 1.0, 2.0], lanes)))
+    flag = jnp.asarray(rng.uniform(size=lanes) < 0.5) if case == "clamp_flag" else None
+    ctx = _adjoint.Context(n_steps=1, save_every=1, controller=controller, anti_windup=anti_windup, friction=True,
+                           piecewise=True, d_piecewise=False, has_disturbance=False, has_flag=flag is not None,
+                           estimates=case == "estimates", switch_times=True)
+    aux = _adjoint._Inputs(dt=1e-3, threshold=1e6, reference=None, disturbance=None, drive_only=flag)
+    gains = dataclasses.replace(g, kp=jnp.asarray(g.kp)[:, None], ki=jnp.asarray(g.ki)[:, None],
+                                kd=jnp.asarray(g.kd)[:, None])
+    # States with errors of +-0.3 rad and integrals large enough to saturate the drive in some lanes.
+    z = jnp.asarray(rng.normal(size=(8, lanes)) * np.array([0.3, 2.0, 1.0, 20.0, 1.0, 1.0, 0.5, 0.3])[:, None])
+    r = jnp.asarray(0.2)
+    n = p.r1 / p.r2
+    surfaces = _adjoint._surfaces(ctx, p, gains)
+    assert len(surfaces) == (3 if case == "estimates" else 2)
+    for surface in surfaces:
+        on = z.at[2].set(n * z[0] + surface.offset)  # g = n theta1 - theta_p + offset = 0
+        field = lambda zz: _adjoint._field(ctx, zz, 0.0, r, None, p, gains, aux)
+        diff = np.asarray(field(on.at[2].add(-1e-12)) - field(on.at[2].add(1e-12)))  # above - below
+        jump = np.stack(_adjoint._field_jump(ctx, on, r, surface.above, surface.below, p, gains, aux))
+        live = np.asarray(jnp.broadcast_to(surface.live, (lanes,)))
+        assert live.sum() >= lanes // 3
+        rows = list(_adjoint._JUMPING)
+        d, j = diff[rows][:, live], jump[:, live]
+        # Each row to 1e-6 of its own largest jump (rounding of the field's large terms aside).
+        tol = 1e-6 * np.max(np.abs(d), axis=1, keepdims=True) + 1e-9 * np.max(np.abs(d))
+        assert np.all(np.abs(j - d) <= tol), np.max(np.abs(j - d) - tol)
+        others = [i for i in range(8) if i not in rows]
+        assert np.max(np.abs(diff[others][:, live])) < 1e-9 * np.max(np.abs(d))
+        assert np.count_nonzero(np.max(np.abs(j), axis=0) > 0) > lanes // 3
+
+
 def test_what_the_adjoint_does_not_cover_is_refused():
     p, g = Params.default(), Gains.default()
     with pytest.raises(ValueError, match="metrics"):
@@ -151,6 +197,20 @@ def test_what_the_adjoint_does_not_cover_is_refused():
         make_loss(p, gradient="adjoint", overshoot_weight=1.0)
     with pytest.raises(ValueError, match="gradient must be one of"):
         make_loss(p, gradient="adjoin")
+    # The switch-time term belongs to the adjoint, in reverse mode, for gains and x0.
+    with pytest.raises(ValueError, match="gradient='adjoint'"):
+        evaluate(p, g, metrics=["rmse"], switch_times=True, t_final=0.01)
+    with pytest.raises(ValueError, match="switch_times"):
+        make_loss(p, switch_times=True, gradient="autodiff")
+    with pytest.raises(ValueError, match="switch_times"):
+        make_loss(p, switch_times=True, effort_weight=1.0)
+    with pytest.raises(ValueError, match="forward mode"):
+        value_and_grad_fn(make_loss(p, gain_map=make_gain_map(g), switch_times=True, t_final=0.01), "forward")
+    with pytest.raises(ValueError, match="does not cover mode_temperature"):
+        make_loss(p, switch_times=True, mode_temperature=1e-4, t_final=0.01)(g)
+    with pytest.raises(ValueError, match="plant parameters"):
+        jax.grad(lambda B: evaluate(dataclasses.replace(p, B=B), g, metrics=["rmse"], gradient="adjoint",
+                                    switch_times=True, t_final=0.01)["rmse"])(1e-3)
 
     def through_the_reference(level):
         ref = paper_reference(level)

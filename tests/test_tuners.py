@@ -303,11 +303,12 @@ def test_cpu_time_budget_stops_the_tuner():
 @pytest.mark.slow
 def test_back_calculation_gradient_through_the_saturation_matches_the_event_located_reference():
     """With the preset's ±24 V drive limit saturating on both steps of a 4 s staircase, the
-    back-calculation anti-windup's jax.grad of the RMSE over the three mode-0 gains (the
+    back-calculation anti-windup's gradient of the RMSE over the three mode-0 gains (the
     contact loop whose gradients the clamp gets most wrong) is within 1 % of central
     differences of the event-located scipy integrator: measured 0.57 %, where the clamp's
-    is 8.9 % off
-    (docs/tuning.md has the 20 s case, all nine gains)."""
+    is 8.9 % off. With the switch-time term (make_loss(switch_times=True)) it is 0.24 %, and
+    0.08 % at half the step: what is left is of order dt, while the exact derivative of the
+    fixed-step loop keeps its 0.6 % (docs/tuning.md has the 20 s case, all nine gains)."""
     from jaxsim.scipy_sim import simulate_scipy
 
     ref = jaxsim.paper_reference(1.0, 2.0)
@@ -315,16 +316,23 @@ def test_back_calculation_gradient_through_the_saturation_matches_the_event_loca
     gmap = tuning.make_gain_map(G, "mode0", "log")
     h = 3e-3
 
-    def relative_error(anti_windup):
-        loss = tuning.make_loss(P, ref, gain_map=gmap, t_final=tf, anti_windup=anti_windup)
-        g = np.asarray(jax.grad(lambda th: loss(th)[0])(jnp.zeros(gmap.size)))
-
+    def truth(anti_windup):
         def ref_loss(theta):
             r = simulate_scipy(P, gmap.to_gains(jnp.asarray(theta)), ref, t_final=tf, anti_windup=anti_windup)
             return np.sqrt(np.mean((r.x[:, 0] - r.ref) ** 2))
 
-        truth = np.array([(ref_loss(h * e) - ref_loss(-h * e)) / (2 * h) for e in np.eye(gmap.size)])
-        return np.linalg.norm(g - truth) / np.linalg.norm(truth)
+        return np.array([(ref_loss(h * e) - ref_loss(-h * e)) / (2 * h) for e in np.eye(gmap.size)])
 
-    assert relative_error("back_calculation") < 0.01
-    assert relative_error("clamp") > 0.05  # the same check sees the clamp's switching error
+    def relative_error(anti_windup, exact, dt=1e-3, **options):
+        loss = tuning.make_loss(P, ref, gain_map=gmap, t_final=tf, anti_windup=anti_windup, dt=dt,
+                                save_every=round(1e-3 / dt), **options)
+        g = np.asarray(jax.grad(lambda th: loss(th)[0])(jnp.zeros(gmap.size)))
+        return np.linalg.norm(g - exact) / np.linalg.norm(exact)
+
+    exact = truth("back_calculation")
+    hard = relative_error("back_calculation", exact)
+    assert hard < 0.01
+    timed = relative_error("back_calculation", exact, switch_times=True)
+    assert timed < 0.004 and timed < 0.6 * hard
+    assert relative_error("back_calculation", exact, dt=5e-4, switch_times=True) < 0.5 * timed
+    assert relative_error("clamp", truth("clamp")) > 0.05  # the same check sees the clamp's switching error
