@@ -616,6 +616,8 @@ def gradient_study(args) -> dict:
               f"{', '.join(f'{h:g}' for h in REFERENCE_FD_STEPS)} in theta (the estimate at the smaller step; the "
               "table gives the relative change between the two).\n"
               "* hard AD: jax.grad of the simulator with the hard mode switch (an elementwise select).\n"
+              "* hard AD + switch times: the same loss's adjoint with the mesh switches' timing added "
+              "(make_loss(switch_times=True): the saltation term at every crossing of a mesh surface).\n"
               "* FD plateau: central differences of the simulator's own hard loss, scanned over steps "
               f"{steps[0]:.0e} to {steps[-1]:.0e}; the plateau is the 3-step window (steps >= 1e-4) with the "
               "smallest spread.\n"
@@ -673,6 +675,9 @@ def gradient_study(args) -> dict:
             rows[T] = fd
             print(f"  T = {T}: loss {float(v):.6f} rad", flush=True)
         plateau = np.array([_plateau(rows[None][i], steps)[0] for i in range(k)])
+        timed_loss = make_loss(params, ref, gain_map=gmap, t_final=tf, dt=dt, anti_windup=anti_windup,
+                               switch_times=True)
+        g_timed = np.asarray(jax.jit(jax.grad(lambda th: timed_loss(th)[0]))(jnp.zeros(k, dtype)))
 
         def err(g):
             return float(np.linalg.norm(g - truth) / np.linalg.norm(truth)), float(
@@ -691,6 +696,7 @@ def gradient_study(args) -> dict:
         add("truth (reference FD)", None, truth)
         table.append(["  rel. change h 1e-2 -> 3e-3"] + [f"{x:.1e}" for x in h_change] + ["", ""])
         e_hard = add("hard AD", None, grads[None])
+        e_timed = add("hard AD + switch times", None, g_timed)
         e_plateau = add("FD plateau (simulator, hard)", None, plateau)
         e_small = add(f"FD h = {steps[0]:.0e} (simulator, hard)", None, rows[None][:, 0])
         e_smooth = {}
@@ -703,17 +709,18 @@ def gradient_study(args) -> dict:
         report.append("\nStep-size scan of the simulator's hard loss (central differences, d loss / d theta):\n\n")
         report.append(_md_table(["h"] + list(gmap.names), [[f"{h:.0e}"] + [f"{x:.4g}" for x in rows[None][:, j]]
                                                            for j, h in enumerate(steps)]))
-        summary[case] = dict(hard=e_hard, plateau=e_plateau, small_h=e_small, smoothed=e_smooth,
+        summary[case] = dict(hard=e_hard, timed=e_timed, plateau=e_plateau, small_h=e_small, smoothed=e_smooth,
                              cosine=err(grads[None])[1], loss_ref=ref_value, loss_sim=loss_values[None],
                              h_change=float(np.max(h_change * np.abs(truth)) / np.max(np.abs(truth))))
-        print(f"  errors vs truth: hard {e_hard:.3g}, FD plateau {e_plateau:.3g}, "
+        print(f"  errors vs truth: hard {e_hard:.3g}, with switch times {e_timed:.3g}, FD plateau {e_plateau:.3g}, "
               + ", ".join(f"T={T:g}: {e:.3g}" for T, e in e_smooth.items()), flush=True)
     # The summary goes first: the error of each case's hard-switch gradient.
     head = ["\n## Summary\n\n", _md_table(
         ["case", "loss, reference [rad]", "loss, simulator [rad]", "error of jax.grad vs truth", "cos",
-         "within 1 %", "truth's own step change (of its largest entry)"],
+         "within 1 %", "with switch times", "within 1 %", "truth's own step change (of its largest entry)"],
         [[case, f"{v['loss_ref']:.6f}", f"{v['loss_sim']:.6f}", f"{100 * v['hard']:.2f} %", f"{v['cosine']:.5f}",
-          "yes" if v["hard"] <= 0.01 else "no", f"{v['h_change']:.1e}"] for case, v in summary.items()])]
+          "yes" if v["hard"] <= 0.01 else "no", f"{100 * v['timed']:.2f} %", "yes" if v["timed"] <= 0.01 else "no",
+          f"{v['h_change']:.1e}"] for case, v in summary.items()])]
     report[2:2] = head
     _write(os.path.join(args.out, "gradients.md"), "".join(report))
     _write(os.path.join(args.out, "gradients.csv"), "\n".join(csv) + "\n")
