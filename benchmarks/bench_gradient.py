@@ -71,8 +71,9 @@ def _adjoint_value_and_grad(t_final: float):
     return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)
 
 
-STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=1,
-                kinds=["forward", "reverse, adjoint", "reverse", "reverse, checkpoint", "forward mode"])
+STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=3,
+                kinds=["forward", "reverse, adjoint", "reverse, adjoint + switch times", "reverse",
+                       "reverse, checkpoint", "forward mode"])
 STREAMED_SMOKE = dict(batches=[2], t_final=0.02, horizons=[0.02], horizon_batch=2, repeats=1,
                       kinds=["forward", "reverse, adjoint", "reverse", "forward mode"])
 
@@ -91,9 +92,10 @@ def _streamed_fn(kind: str, batch: int, t_final: float):
     gm = make_gain_map(Gains.default(), "all", "log")
     # "reverse, adjoint": the hand-written adjoint (jaxsim._adjoint); the other kinds JAX's
     # own derivatives of evaluate's loop, whose forward run is the unit.
-    gradient = "adjoint" if kind == "reverse, adjoint" else "autodiff"
+    # "+ switch times": the adjoint with the mesh switches' saltation term (switch_times=True).
+    gradient = "adjoint" if kind.startswith("reverse, adjoint") else "autodiff"
     loss = make_loss(plants, gain_map=gm, t_final=t_final, dt=C.DT, checkpoint=(kind == "reverse, checkpoint"),
-                     gradient=gradient)
+                     gradient=gradient, switch_times=kind.endswith("switch times"))
     if kind == "forward":
         f = lambda th, pl: loss(th, pl)[0]
     else:
@@ -133,7 +135,8 @@ def streamed(args) -> dict:
     md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
           "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
           "float64, dt = 1 ms. reverse, adjoint: the hand-written adjoint (`gradient=\"adjoint\"`, the tuners' "
-          "default); reverse / reverse, checkpoint / forward mode: JAX's own derivatives. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
+          "default); + switch times: the same with the mesh switches' saltation term (`switch_times=True`); "
+          "reverse / reverse, checkpoint / forward mode: JAX's own derivatives. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
           "over_forward: run time over the forward run's at the same batch and horizon; compile_s: "
           "lowering and compiling the jitted function (wall).\n\n"
           + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "cpu_s", "cpu_over_forward",
