@@ -491,7 +491,8 @@ def evaluate(
             own derivatives of the loop, every metric and option) or ``"adjoint"`` (the
             hand-written adjoint of ``jaxsim._adjoint``: several times cheaper gain
             gradients, for ``metrics`` among ``rmse`` and ``diverged`` and the options that
-            module covers; reverse mode only, since ``jax.jvp`` cannot pass through it).
+            module covers; reverse mode only, since ``jax.jvp`` cannot pass through it;
+            each device's lanes in one block unless ``lane_block`` is given).
         switch_times: with ``gradient="adjoint"``, add to the gradient how the mesh's mode
             switches move in time (the saltation term of ``jaxsim._adjoint._saltation``):
             the gradient of the continuous-time loss rather than the exact derivative of
@@ -519,6 +520,11 @@ def evaluate(
         # Concrete even when evaluate itself is traced, so its segments are known statically.
         with jax.ensure_compile_time_eval():
             reference = paper_reference(dtype=jnp.result_type(params.m))
+    if gradient == "adjoint" and simulate_options.get("lane_block") is None:
+        # The adjoint runs each device's lanes in one block: as fast as cache-sized blocks
+        # (1.0717 s against 1.0766 s for 4096 x 2 s value-and-gradients, alternating) and
+        # a loop level less to compile (5.6 s against 6.4 s in the same run).
+        simulate_options = dict(simulate_options, lane_block=0)
     setup = prepare(params, gains, reference, **simulate_options)
     if segment_starts is None:
         segment_starts = reference_segments(reference, setup.t_final)
