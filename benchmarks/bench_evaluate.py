@@ -18,7 +18,9 @@ ahead of time and timed as the minimum over repeats:
 Then, each in a child process (its own peak RSS, compile included): ``evaluate`` of
 4096 runs with every metric, and a ``jaxsim sweep``-equivalent process (``run_sweep`` of
 the Monte Carlo definition, 1024 samples, one controller) against a bare process that
-only simulates the same 1024 parameter sets to the final state.
+only simulates the same 1024 parameter sets to the final state: first cold (no
+compilation cache), then warm (``jaxsim.enable_compilation_cache`` in a fresh folder, the
+second of two identical processes: what the command line does on a rerun).
 
     python benchmarks/bench_evaluate.py            # full sizes (~5 min on 2 cores)
     python benchmarks/bench_evaluate.py --smoke
@@ -50,6 +52,7 @@ def child(what: str, cfg: dict) -> dict:
     import jaxsim
     from jaxsim import sweep as sw
 
+    jaxsim.enable_compilation_cache()  # JAXSIM_CACHE_DIR, set by main: "off" for the cold runs
     tf = cfg["t_final"]
     if what == "evaluate_rss":
         params, gains = C.default_scenario(cfg["rss_batch"], "float64")
@@ -159,12 +162,26 @@ def main(argv=None) -> dict:
     rows.append(scipy_row)
 
     C.say("child processes: evaluate at the RSS batch, sweep and bare processes ...")
-    rss = C.run_child(__file__, "evaluate_rss", cfg_name)
-    sweep = C.run_child(__file__, "sweep", cfg_name)
-    bare = C.run_child(__file__, "bare", cfg_name)
+    import os
+    import tempfile
+
+    cold = dict(os.environ, JAXSIM_CACHE_DIR="off")
+    rss = C.run_child(__file__, "evaluate_rss", cfg_name, env=cold)
+    sweep = C.run_child(__file__, "sweep", cfg_name, env=cold)
+    bare = C.run_child(__file__, "bare", cfg_name, env=cold)
     procs = [{"process": f"evaluate, every metric, batch {rss['batch']}", **rss},
              {"process": f"run_sweep, Monte Carlo, {sweep['rows']} samples", **sweep},
              {"process": f"bare simulate, the same {bare['rows']} parameter sets", **bare}]
+    warm = {}
+    if not args.smoke:  # each warm figure: the second of two processes sharing a fresh cache folder
+        for what in ("sweep", "bare"):
+            with tempfile.TemporaryDirectory() as cache:
+                env = dict(os.environ, JAXSIM_CACHE_DIR=cache)
+                first = C.run_child(__file__, what, cfg_name, env=env)
+                warm[what] = C.run_child(__file__, what, cfg_name, env=env)
+                warm[what]["first_wall_s"] = first["wall_s"]
+        procs += [{"process": "run_sweep, warm compilation cache", **warm["sweep"]},
+                  {"process": "bare simulate, warm compilation cache", **warm["bare"]}]
     summary = {
         "evaluate_all_over_final_state": ev["over_final_state"],
         "evaluate_rmse_over_final_state": next(r for r in rows if r["path"] == "evaluate, rmse only")["over_final_state"],
@@ -175,6 +192,8 @@ def main(argv=None) -> dict:
         "evaluate_vs_scipy_sims_per_s": ev["sims_per_s"] / scipy_row["sims_per_s"],
         "evaluate_rss_batch_peak_mib": rss["peak_rss_mib"],
         "sweep_process_over_bare_process": sweep["wall_s"] / bare["wall_s"],
+        "sweep_process_over_bare_process_warm_cache": (warm["sweep"]["wall_s"] / warm["bare"]["wall_s"]
+                                                        if warm else None),
         "devices": len(jax.local_devices()),
         "dtype": "float64",
     }
@@ -184,7 +203,7 @@ def main(argv=None) -> dict:
           + C.md_table(rows, ["path", "batch", "steps", "run_s", "compile_s", "steps_per_s", "cpu_over_wall",
                               "over_final_state", "sims_per_s"])
           + "\nWhole processes (imports and compiles included):\n\n"
-          + C.md_table(procs, ["process", "wall_s", "peak_rss_mib"])
+          + C.md_table(procs, ["process", "wall_s", "first_wall_s", "peak_rss_mib"])
           + "\nSummary: " + json.dumps(summary, default=str) + "\n")
     payload = {"smoke": bool(args.smoke), "config": cfg, "rows": rows, "processes": procs, "summary": summary}
     C.write_results("bench_evaluate", payload, args.out, md)

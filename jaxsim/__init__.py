@@ -116,6 +116,9 @@ from ._sweep_spec import Sweep as Sweep
 from ._sweep_store import SweepResult as SweepResult
 from ._sweep_store import load_results as load_results
 
+# Compiled programs kept on disk between processes (the command line does this itself)
+from ._cache import enable_compilation_cache as enable_compilation_cache
+
 try:
     __version__ = _metadata.version("jaxsim-backlash")
 except _metadata.PackageNotFoundError:  # a source tree that was never installed

@@ -31,6 +31,13 @@ transpose is taken by ``jax.vjp`` instead (right, not fast). Derivatives with re
 the reference, the disturbance or dt are refused with a ValueError (``gradient="autodiff"``
 gives them).
 
+The switch-time term (``Context.switch_times``; ``evaluate(..., switch_times=True)``): the
+exact derivative of the fixed-step loop holds every mode switch where the step grid puts
+it. With the term, each crossing of a mesh surface adds its saltation term
+(``_saltation``): the gradient of the continuous-time loss to O(dt) instead (on the 20 s
+paper run with back-calculation 0.55 % from the event-located truth against 1.02 %;
+docs/tuning.md), for 15-23 % more value-and-gradient time.
+
 What it covers (``unsupported`` names what it does not): the switched and drive-only
 controllers (also the sweeps' drive-only flag), RK4, the hard mode switch, the linear
 contact law, a continuous controller, the clamp and back-calculation anti-windup,

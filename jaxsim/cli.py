@@ -33,6 +33,10 @@ this file:
   interrupt (so it can read the state the run left on disk).
 
 The line is then ``jaxsim <command>: interrupted: <message>``.
+
+Compiled programs are kept on disk between runs (``jaxsim._cache``: ``$JAXSIM_CACHE_DIR``,
+default ``~/.cache/jaxsim/xla``; ``JAXSIM_CACHE_DIR=off`` turns it off), so a rerun of the
+same command skips most of its compile time.
 """
 
 from __future__ import annotations
@@ -175,6 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
+        # Compiled programs kept on disk: a rerun loads them (JAXSIM_CACHE_DIR=off: none; _cache).
+        from ._cache import enable_compilation_cache
+
+        enable_compilation_cache()
         with keep_interrupts():  # a Ctrl-C that lands in a gc callback still stops the command
             return int(module.run(args) or 0)
     except KeyboardInterrupt as err:

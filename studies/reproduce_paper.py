@@ -658,4 +658,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 if __name__ == "__main__":
+    # As the command line does: compiled programs kept on disk, so a rerun skips most of its
+    # compile time (JAXSIM_CACHE_DIR=off: none; jaxsim._cache).
+    jaxsim.enable_compilation_cache()
     sys.exit(main())

@@ -1,10 +1,16 @@
 """Tests run in float64 (reference checks): x64 is on before any array is created."""
 
 import importlib
+import os
 import sys
 from pathlib import Path
 
 import jax
+
+# The command line keeps compiled programs on disk (jaxsim._cache); the suite, and the CLI
+# processes it starts, do not write into the user's cache (tests/test_reliability.py
+# checks the cache itself in a folder of its own).
+os.environ["JAXSIM_CACHE_DIR"] = "off"
 
 jax.config.update("jax_enable_x64", True)
 

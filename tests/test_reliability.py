@@ -9,6 +9,7 @@ with a meaningful exit status, never as a traceback.
 
 import contextlib
 import io
+import json
 import math
 import os
 import signal
@@ -262,6 +263,32 @@ def _jaxsim(*args, **kwargs):
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
     return subprocess.run([sys.executable, "-m", "jaxsim.cli", *args], capture_output=True, text=True,
                           cwd=kwargs.get("cwd"), env=env, timeout=120)
+
+
+def test_compiled_programs_cache_between_cli_processes(tmp_path, monkeypatch):
+    """JAXSIM_CACHE_DIR=<folder>: the first process writes its compiled programs there, a
+    second identical process reads them and writes the same numbers; =off turns it off
+    (nothing created, not even under XDG_CACHE_HOME)."""
+    cache = tmp_path / "cache"
+
+    def run(value, out, **extra):
+        env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu", JAXSIM_CACHE_DIR=value, **extra)
+        proc = subprocess.run([sys.executable, "-m", "jaxsim.cli", "simulate", "--no-plot", "--t-final", "0.5",
+                               "--out", str(tmp_path / out)], capture_output=True, text=True, env=env, timeout=120)
+        assert proc.returncode == 0, proc.stderr
+        return json.loads((tmp_path / out / "metrics.json").read_text())
+
+    first = run(str(cache), "first")
+    written = sorted(p.name for p in cache.iterdir())
+    assert written, "nothing cached"
+    assert run(str(cache), "second") == first  # the same numbers from the loaded programs
+    assert sorted(p.name for p in cache.iterdir()) == written  # read, not compiled again
+    xdg = tmp_path / "xdg"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(xdg))
+    monkeypatch.setenv("JAXSIM_CACHE_DIR", "off")
+    assert jaxsim.enable_compilation_cache() is None and not xdg.exists()
+    monkeypatch.delenv("JAXSIM_CACHE_DIR")
+    assert jaxsim._cache.default_cache_dir() == str(xdg / "jaxsim" / "xla")
 
 
 def _cli_cases(tmp):
