@@ -265,23 +265,36 @@ def _jaxsim(*args, **kwargs):
                           cwd=kwargs.get("cwd"), env=env, timeout=120)
 
 
-def test_compiled_programs_cache_between_cli_processes(tmp_path, monkeypatch):
-    """JAXSIM_CACHE_DIR=<folder>: the first process writes its compiled programs there, a
-    second identical process reads them and writes the same numbers; =off turns it off
-    (nothing created, not even under XDG_CACHE_HOME)."""
+_CACHED_PROGRAM = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+import jaxsim
+used = jaxsim.enable_compilation_cache()
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # cache even this small program
+m = jaxsim.evaluate(jaxsim.Params.default(), jaxsim.Gains.default(), metrics=["rmse"], t_final=0.05)
+print(used, repr(float(m["rmse"])))
+"""
+
+
+def test_compiled_programs_cache_between_processes(tmp_path, monkeypatch):
+    """JAXSIM_CACHE_DIR=<folder>: a first process writes its compiled programs there, a
+    second identical one reads them and gets the same numbers; =off turns it off (nothing
+    created, not even under XDG_CACHE_HOME); the command line switches it on before its
+    command runs."""
     cache = tmp_path / "cache"
 
-    def run(value, out, **extra):
-        env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu", JAXSIM_CACHE_DIR=value, **extra)
-        proc = subprocess.run([sys.executable, "-m", "jaxsim.cli", "simulate", "--no-plot", "--t-final", "0.5",
-                               "--out", str(tmp_path / out)], capture_output=True, text=True, env=env, timeout=120)
+    def run():
+        env = dict(os.environ, JAX_PLATFORMS="cpu", JAXSIM_CACHE_DIR=str(cache))
+        proc = subprocess.run([sys.executable, "-c", _CACHED_PROGRAM], capture_output=True, text=True, env=env,
+                              timeout=120)
         assert proc.returncode == 0, proc.stderr
-        return json.loads((tmp_path / out / "metrics.json").read_text())
+        return proc.stdout.split()
 
-    first = run(str(cache), "first")
+    first = run()
+    assert first[0] == str(cache)
     written = sorted(p.name for p in cache.iterdir())
     assert written, "nothing cached"
-    assert run(str(cache), "second") == first  # the same numbers from the loaded programs
+    assert run() == first  # the same numbers from the loaded programs
     assert sorted(p.name for p in cache.iterdir()) == written  # read, not compiled again
     xdg = tmp_path / "xdg"
     monkeypatch.setenv("XDG_CACHE_HOME", str(xdg))
@@ -289,6 +302,10 @@ def test_compiled_programs_cache_between_cli_processes(tmp_path, monkeypatch):
     assert jaxsim.enable_compilation_cache() is None and not xdg.exists()
     monkeypatch.delenv("JAXSIM_CACHE_DIR")
     assert jaxsim._cache.default_cache_dir() == str(xdg / "jaxsim" / "xla")
+    # The command line calls it before the command (here one that stops on its options).
+    calls = []
+    monkeypatch.setattr(jaxsim._cache, "enable_compilation_cache", lambda: calls.append(1))
+    assert cli.main(["simulate", "--dt", "-1"]) == 2 and calls == [1]
 
 
 def _cli_cases(tmp):
