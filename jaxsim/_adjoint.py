@@ -347,7 +347,7 @@ def _surfaces(ctx, P, G) -> list:
 
     def ind(pos, neg):
         w0 = jnp.where(pos, one, like)
-        w2 = jnp.where(~jnp.asarray(pos) & neg, one, like)
+        w2 = jnp.where(~pos & neg, one, like)
         return w0, one - w0 - w2, w2
 
     yes, no = jnp.ones(like.shape, bool), jnp.zeros(like.shape, bool)
@@ -369,7 +369,7 @@ def _surfaces(ctx, P, G) -> list:
 _JUMPING = (1, 3, 4, 5, 6)
 
 
-def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> tuple:
+def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> jax.Array:
     """The switching times' term of step k: coefficients c with lambda_k += grad(g) (c . lambda_{k+1}).
 
     The fixed-step loop picks each stage's mode from its state, so its exact derivative
@@ -397,10 +397,8 @@ def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> tuple:
         ``c`` (5, lanes), a row per component of ``_JUMPING`` (one stored array: one store
         kernel per replayed step rather than five).
     """
-    inv_r2 = 1.0 / P.r2
-    n = P.r1 * inv_r2
-    r3_a = n * z[0] - z[2]
-    r3_b = n * z_next[0] - z_next[2]
+    r3_a = mesh_deflections(z[0], z[1], z[2], z[3], P)[0]
+    r3_b = mesh_deflections(z_next[0], z_next[1], z_next[2], z_next[3], P)[0]
     zero = jnp.zeros_like(r3_a)
     one = jnp.ones_like(r3_a)
     total = [zero] * len(_JUMPING)
@@ -413,7 +411,7 @@ def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> tuple:
         alpha = ga / jnp.where(crossed, -step_change, one)
         z_s = z + alpha * (z_next - z)
         r_s = s.r if ctx.piecewise else s.r + alpha * (s.r_end - s.r)
-        rate = n * z_s[1] - z_s[3]
+        rate = mesh_deflections(z_s[0], z_s[1], z_s[2], z_s[3], P)[1]  # r3dot
         ok = surface.live & crossed & (rate * step_change > 0)
         inv_rate = jnp.where(ok, 1.0 / jnp.where(ok, jnp.abs(rate), one), zero)
         jump = _field_jump(ctx, z_s, r_s, surface.above, surface.below, P, G, aux)
