@@ -7,7 +7,8 @@ fits the ``Params`` fields named by ``--fit`` with ``jaxsim.identify`` on the de
 and the default gains (or a ``gains.json`` as ``jaxsim tune`` writes it), and writes to
 ``--out``:
 
-* ``identify.json``: estimates, standard deviations, 95 % intervals and fit diagnostics
+* ``identify.json``: estimates, standard deviations, 95 % intervals (likelihood ratio, and
+  Wald beside them) and fit diagnostics
   (``IdentifyResult.summary()``) plus the settings;
 * ``identify_fit.png``: measured and fitted theta1 and theta_p, and the residuals.
 
@@ -211,8 +212,10 @@ def run(args: argparse.Namespace) -> int:
         json.dump(summary, fh, indent=1)
     for k in result.fit:
         lo, hi = summary["interval_95"][k]
+        kind = {"profile": "likelihood ratio", "hull": "hull of likelihood ratio and Wald",
+                "wald": "Wald"}[summary["interval_95_kind"]]
         print(f"  {k} = {summary['estimates'][k]:.6g} ± {summary['std'][k]:.3g} {summary['units'][k]} "
-              f"(95 %: {lo:.6g} to {hi:.6g})")
+              f"(95 %, {kind}: {lo:.6g} to {hi:.6g})")
     print(f"  loss {summary['loss']:.4g}, residual RMS theta1 {summary['residual_rms_rad']['theta1']:.3g} rad, "
           f"theta_p {summary['residual_rms_rad']['theta_p']:.3g} rad (misfit {summary['misfit']['theta1']:.3g}, "
           f"{summary['misfit']['theta_p']:.3g}); {summary['gap_crossings']} gap crossings; "

@@ -20,7 +20,15 @@ The pieces, in the order ``identify`` runs them:
 5. if the noise was estimated: the channel scales re-estimated from the winner's residuals
    and a short refit (so the pooled residual variance of the covariance formula holds);
 6. the Gauss-Newton covariance sigma^2 (J^T J)^-1 in log-parameter space, mapped to each
-   field by the delta method, and the diagnostics an engineer needs to judge the fit.
+   field by the delta method, and the diagnostics an engineer needs to judge the fit;
+7. the likelihood-ratio profile of each field: the hard-switch loss on a grid of
+   -32 ... +32 standard deviations along the field's Gauss-Newton ridge, from which
+   ``IdentifyResult.interval`` reads the 95 % likelihood-ratio interval (calibrated on
+   the rough loss, where the Wald interval value -+ 1.96 std is not, once the data cross
+   the gap 10 times; with fewer crossings the default is the hull of both;
+   docs/identify.md); where a profile point
+   fits better than the Levenberg-Marquardt end point, the estimate moves there (and the
+   profile is taken again if it moved far).
 
 Batched data: ``measured.x`` may carry leading batch axes (repeated experiments sharing
 ``t`` and ``ref``, e.g. noise seeds); every dataset gets its own multi-start and its own
@@ -61,6 +69,19 @@ _NOISE_FLOOR = 1e-12
 # factor 1.78 apart, 3 decades in all; docs/identify.md, "Multi-start").
 _B_START_DECADES = 1.5
 _B_START_COUNT = 13
+
+# The profile grid [Gauss-Newton standard deviations of the field]: a step of 1/4 out to
+# +-8, where every 95 % interval measured in docs/identify.md ends, then steps of 2 out
+# to +-32 (a loss that flat makes the interval open beyond the grid: 0 or inf).
+PROFILE_GRID = np.concatenate([np.arange(-32.0, -8.0, 2.0), np.arange(-8.0, 8.0 + 1e-9, 0.25),
+                               np.arange(10.0, 32.0 + 1e-9, 2.0)])
+# IdentifyResult.interval's kinds, and the gap crossings from which "auto" takes the
+# likelihood-ratio interval alone (docs/identify.md, "Intervals").
+INTERVAL_KINDS = ("auto", "profile", "wald", "hull")
+PROFILE_MIN_CROSSINGS = 10
+# An estimate that the profile moves by more than this many standard deviations of a field
+# gets a second profile, centred on it.
+PROFILE_RECENTRE = 2.0
 
 
 # --------------------------------------------------------------------------------------
@@ -202,6 +223,18 @@ class IdentifyResult:
         fitted: the fitted simulation (hard model) at the measured sample times.
         residuals: (*batch, T, 2) simulated minus measured [theta1, theta_p] [rad].
         history: ``IdentifyHistory``.
+        profile: ``{field: {"values": (*batch, G) [SI], "delta_chi2": (*batch, G), "chi2_min"}}``, the
+            likelihood-ratio profile of each field (``None`` with ``profile=False``): at
+            G points ``PROFILE_GRID`` standard deviations from the estimate along the
+            field's Gauss-Newton ridge (the other fitted fields at their conditional
+            optimum of the local quadratic model, theta + s Cov[:, k] / std_k in
+            log-parameters), the increase of the hard-switch residual sum of squares over
+            the lowest one found (estimate or profile point; ``"chi2_min"`` (*batch,)),
+            divided by sigma2.
+            ``interval`` reads its intervals from it.
+        from_profile: (*batch,) True where a profile point fitted better than the
+            Levenberg-Marquardt end point, so that the estimate (and everything computed
+            at it: std, residuals, fitted run) is that point.
         wall_time: seconds ``identify`` took (compiling included).
     """
 
@@ -236,13 +269,57 @@ class IdentifyResult:
     fitted: Trajectory
     residuals: np.ndarray
     history: IdentifyHistory
+    profile: Optional[dict]
+    from_profile: np.ndarray
     wall_time: float
 
-    def interval(self, field: str, level: float = 0.95) -> tuple:
-        """Wald interval ``value -+ z std`` of a field [SI] (z = 1.96 for 95 %)."""
-        z = _normal_quantile(0.5 + 0.5 * level)
+    def interval(self, field: str, level: float = 0.95, kind: str = "auto") -> tuple:
+        """Confidence interval ``(lo, hi)`` of a field [SI], arrays of the batch shape.
+
+        Args:
+            field: a fitted field.
+            level: the confidence level (0.95: 95 %).
+            kind: which interval (docs/identify.md, "Intervals", gives the coverage of each):
+
+                * ``"profile"``: the likelihood-ratio interval, the outermost values of the
+                  profile whose ``delta_chi2`` is <= z^2 (3.84 for 95 %), linearly
+                  interpolated to the threshold; 0 or inf where the profile stays below
+                  the threshold to the end of its grid (the data do not bound the field
+                  that way). It follows the hard-switch loss itself, staircase and all.
+                * ``"wald"``: ``value -+ z std``, from the local quadratic model of the loss.
+                * ``"hull"``: the smallest interval holding both.
+                * ``"auto"`` (default): ``"profile"`` for datasets that cross the gap at
+                  least ``PROFILE_MIN_CROSSINGS`` (10) times, ``"hull"`` for the others.
+                  Measured on the benchmark: with 14 crossings the profile interval covers
+                  the truth in 91-97 % of the seeds where the Wald one covers 73-100 %;
+                  with 5 or 6 crossings the loss has cells narrower than the profile's grid
+                  (the truth can fit better than every point the grid holds), and the
+                  profile interval covers in as few as 0 % of the seeds (3 mm), the Wald
+                  one in 86-100 %: the hull keeps the wider.
+
+                Without a profile (``identify(..., profile=False)``) every kind is the
+                Wald interval.
+        """
+        if field not in self.fit:
+            raise ValueError(f"{field!r} was not fitted; fitted fields: {self.fit}")
+        if not 0.0 < float(level) < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level!r}")
+        if kind not in INTERVAL_KINDS:
+            raise ValueError(f"kind must be one of {INTERVAL_KINDS}, got {kind!r}")
+        z = _normal_quantile(0.5 + 0.5 * float(level))
         v, s = np.asarray(self.estimates[field]), np.asarray(self.std[field])
-        return v - z * s, v + z * s
+        wald = (v - z * s, v + z * s)
+        if kind == "wald" or self.profile is None:
+            return wald
+        prof = self.profile[field]
+        lr = _profile_interval(np.asarray(prof["values"]), np.asarray(prof["delta_chi2"]), z * z)
+        if kind == "profile":
+            return lr
+        hull = (np.fmin(lr[0], wald[0]), np.fmax(lr[1], wald[1]))
+        if kind == "hull":
+            return hull
+        rich = np.asarray(self.gap_crossings) >= PROFILE_MIN_CROSSINGS
+        return np.where(rich, lr[0], hull[0]), np.where(rich, lr[1], hull[1])
 
     def summary(self) -> dict:
         """The estimates and diagnostics as plain Python values (for JSON), unbatched data only."""
@@ -255,6 +332,11 @@ class IdentifyResult:
             "std": {k: f(v) for k, v in self.std.items()},
             "units": {k: PARAM_UNITS.get(k, "") for k in self.fit},
             "interval_95": {k: [f(a) for a in self.interval(k)] for k in self.fit},
+            "interval_95_kind": ("wald" if self.profile is None else
+                                 "profile" if int(self.gap_crossings) >= PROFILE_MIN_CROSSINGS else "hull"),
+            "interval_95_profile": ({k: [f(a) for a in self.interval(k, kind="profile")] for k in self.fit}
+                                    if self.profile is not None else None),
+            "interval_95_wald": {k: [f(a) for a in self.interval(k, kind="wald")] for k in self.fit},
             "loss": f(self.loss),
             "chi2": f(self.chi2),
             "sigma2": f(self.sigma2),
@@ -274,6 +356,7 @@ class IdentifyResult:
             "gap_crossings_model": int(self.gap_crossings_model),
             "gap_entries_model": int(self.gap_entries_model),
             "jacobian": self.jacobian,
+            "from_profile": bool(self.from_profile),
             "wall_time_s": float(self.wall_time),
         }
 
@@ -711,6 +794,7 @@ def identify(
     max_iter: int = 40,
     gn_tol: float = 0.05,
     max_step: float = 1.0,
+    profile: bool = True,
     verbose: bool = False,
     **simulate_options: Any,
 ) -> IdentifyResult:
@@ -756,6 +840,12 @@ def identify(
         gn_tol: a run has converged when the undamped Gauss-Newton step is shorter than
             ``gn_tol`` standard deviations of the estimate.
         max_step: largest change of a log-parameter in one step (1: a factor e).
+        profile: compute the likelihood-ratio profile of every fitted field (G = 89
+            hard-switch simulations per field and dataset, in batches of the
+            multi-start's size, so no new compile: about 1 s for one 20 s dataset here)
+            for ``IdentifyResult.interval``, and the estimate moved to the profile's best
+            point where that fits better (``from_profile``); ``False`` leaves the
+            Levenberg-Marquardt end point and the Wald intervals only.
         verbose: print one line per iteration.
         **simulate_options: passed to ``simulate`` (``dt`` (default 1e-3 s), ``x0``,
             ``controller_state0``, ``method``, ``contact_law``, ``controller_period``,
@@ -932,29 +1022,80 @@ def identify(
         status_best = np.repeat(status_best[pick2], r_runs)
 
     # 4. The estimate, its covariance and the diagnostics, at the winner.
-    final = problem.evaluate(lv_best, scale, full=True)
     rows0 = np.arange(d) * r_runs
-    final = {k: v[rows0] for k, v in final.items()}
     lv_best, status_best = lv_best[rows0], status_best[rows0]
+
+    def at(lv):
+        # The full evaluation at one point per dataset, in the batch of D R runs (the
+        # compiled program of the refit).
+        out = problem.evaluate(np.repeat(lv, r_runs, axis=0), scale, full=True)
+        out = {k: v[rows0] for k, v in out.items()}
+        cov = (out["chi2"] / n_eff)[:, None, None] * _pinv(out["JTJ"])
+        return out, cov
+
+    final, cov = at(lv_best)
+
+    # 5. The likelihood-ratio profile of each field, batched like the screen. The
+    # hard-switch loss is rough, and a profile point may fit better than the
+    # Levenberg-Marquardt end point: the estimate then moves to the best point found, and
+    # if it moved by more than PROFILE_RECENTRE standard deviations of a field, the
+    # profile is taken again around it (once).
+    profiles = None
+    moved = np.zeros(d, bool)
+    if profile:
+        chunk = n_start  # the screen's batch of D x S runs: its compiled program serves here
+        for attempt in range(2):
+            lv_grid, chi2_grid = [], []
+            for j in range(p):
+                sd = np.sqrt(np.maximum(cov[:, j, j], 0.0))
+                ok = np.isfinite(sd) & (sd > 0)
+                ridge = np.where(ok[:, None], cov[:, :, j] / np.where(ok, sd, 1.0)[:, None], 0.0)  # (D, p)
+                pts = lv_best[:, None, :] + PROFILE_GRID[None, :, None] * ridge[:, None, :]  # (D, G, p)
+                lv_grid.append(pts)
+                chi2_grid.append(_chi2_on_grid(problem, pts, scale, chunk))
+            grid_chi2 = np.stack(chi2_grid, axis=1).reshape(d, -1)  # (D, p G)
+            grid_lv = np.stack(lv_grid, axis=1).reshape(d, -1, p)
+            best = np.argmin(grid_chi2, axis=1)
+            better = grid_chi2[np.arange(d), best] < final["chi2"]
+            if not better.any():
+                break
+            lv_new = np.where(better[:, None], grid_lv[np.arange(d), best], lv_best)
+            std_log_old = np.sqrt(np.maximum(np.einsum("mii->mi", cov), 0.0))
+            far = np.any(np.abs(lv_new - lv_best) > PROFILE_RECENTRE * std_log_old, axis=1) & better
+            lv_best, moved = lv_new, moved | better
+            final, cov = at(lv_best)
+            if attempt == 1 or not far.any():
+                break
+        found = np.minimum(final["chi2"], np.min(grid_chi2, axis=1))
+        s2 = np.maximum(final["chi2"] / n_eff, np.finfo(float).tiny)
+        profiles = {k: {"values": np.exp(lv_grid[j][..., j]),
+                        "delta_chi2": (chi2_grid[j] - found[:, None]) / s2[:, None],
+                        "chi2_min": found} for j, k in enumerate(fit)}
+
     chi2 = final["chi2"]
     sigma2 = chi2 / n_eff
     jtj = final["JTJ"]
-    cov = sigma2[:, None, None] * _pinv(jtj)
     std_log = np.sqrt(np.maximum(np.einsum("mii->mi", cov), 0.0))
     values = np.exp(lv_best)
     small = _gn_length(jtj, final["JTr"], sigma2) < gn_tol
+    # A moved estimate is the lowest point of its profile: a local minimum of the
+    # switched model along the ridge, at the grid's resolution.
+    status_best = np.where(moved, "local minimum", status_best)
     status_best = np.where(small, "converged", np.where(status_best == "converged", "local minimum", status_best))
     converged = (status_best == "converged") | (status_best == "local minimum")
     cond = np.array([np.linalg.cond(a) if np.all(np.isfinite(a)) else np.inf for a in jtj])
+
+    def shaped(a):
+        a = np.asarray(a)
+        return a.reshape(batch + a.shape[1:])
+
+    if profiles is not None:
+        profiles = {k: {name: shaped(a) for name, a in v.items()} for k, v in profiles.items()}
     res_rad = final["r"] * scale[:, None, :]
     rms = np.sqrt(np.mean(res_rad**2, axis=1))  # (D, 2)
     gap_hat = (values[:, fit.index("B")] if "B" in fit else np.full(d, float(params0.B))) / float(params0.r2)
     crossings = _count_data_crossings(r3, gap_hat)
     crossings_model, entries_model = _count_model_crossings(final["mode"])
-
-    def shaped(a):
-        a = np.asarray(a)
-        return a.reshape(batch + a.shape[1:])
 
     # The fitted run (hard model) at the measured times.
     fitted = Trajectory(
@@ -998,8 +1139,55 @@ def identify(
         fitted=fitted,
         residuals=shaped(res_rad),
         history=_history(rows, refit_rows, fit, d, batch, n_total),
+        profile=profiles,
+        from_profile=shaped(moved),
         wall_time=time.perf_counter() - wall0,
     )
+
+
+def _chi2_on_grid(problem: "_Problem", points: np.ndarray, scale: np.ndarray, chunk: int) -> np.ndarray:
+    """Hard-switch chi2 (D, G) at log-parameter points (D, G, p), ``chunk`` points per dataset per call.
+
+    Every call has the same shape (the last chunk is padded with its own last point), so
+    one compiled program serves them all.
+    """
+    d, g, p = points.shape
+    out = np.empty((d, g))
+    for a in range(0, g, chunk):
+        idx = np.minimum(np.arange(a, a + chunk), g - 1)
+        c = problem.evaluate(points[:, idx].reshape(d * chunk, p), scale, jac="none")["chi2"]
+        c = np.where(np.isfinite(c), c, np.inf).reshape(d, chunk)
+        n = min(chunk, g - a)
+        out[:, a:a + n] = c[:, :n]
+    return out
+
+
+def _profile_interval(values: np.ndarray, delta: np.ndarray, q: float) -> tuple:
+    """(lo, hi) of the outermost profile points with delta <= q, interpolated in log(value).
+
+    ``values`` and ``delta`` (*batch, G), the values increasing along the last axis; an
+    end of the set at the end of the grid gives 0 (lo) or inf (hi).
+    """
+    lv = np.log(values)
+    inside = delta <= q
+    g = delta.shape[-1]
+    any_in = inside.any(axis=-1)
+    i_lo = np.argmax(inside, axis=-1)
+    i_hi = g - 1 - np.argmax(inside[..., ::-1], axis=-1)
+    take = lambda a, i: np.take_along_axis(a, np.clip(i, 0, g - 1)[..., None], axis=-1)[..., 0]
+
+    def edge(i_in, i_out, open_value):
+        d_in, d_out = take(delta, i_in), take(delta, i_out)
+        l_in, l_out = take(lv, i_in), take(lv, i_out)
+        f = np.clip((q - d_in) / np.where(d_out > d_in, d_out - d_in, 1.0), 0.0, 1.0)
+        f = np.where(np.isfinite(d_out), f, 0.0)  # a diverged neighbour: stop at the inside point
+        bound = np.exp(l_in + f * (l_out - l_in))
+        at_end = (i_out < 0) | (i_out > g - 1)
+        return np.where(at_end, open_value, bound)
+
+    lo = edge(i_lo, i_lo - 1, 0.0)
+    hi = edge(i_hi, i_hi + 1, np.inf)
+    return np.where(any_in, lo, np.nan), np.where(any_in, hi, np.nan)
 
 
 def reference_at(reference, t, dt) -> np.ndarray:

@@ -128,6 +128,92 @@ def test_std_matches_spread_over_noise_seeds():
         np.testing.assert_allclose(res.misfit[c][1:], 1.0, atol=0.2, err_msg=c)
 
 
+# --- the likelihood-ratio profile and its intervals ----------------------------------------------
+
+def test_profile_is_the_loss_and_its_intervals_hold_their_level():
+    res = _batch_fit()
+    prof = res.profile["B"]
+    values, delta, chi2_min = (np.asarray(prof[k]) for k in ("values", "delta_chi2", "chi2_min"))
+    assert values.shape == delta.shape == (N_SEEDS + 1, 89) and np.all(np.diff(values[1:], axis=1) > 0)
+    # The lowest point found is the estimate or a profile point; where a profile point
+    # fitted better than the Levenberg-Marquardt end point, the estimate is that point.
+    low = np.minimum(np.min(delta, axis=1), (res.chi2 - chi2_min) / res.sigma2)
+    np.testing.assert_allclose(low[1:], 0.0, atol=1e-9)
+    moved = np.flatnonzero(res.from_profile[1:]) + 1
+    assert moved.size > 0  # the rough loss: 4 of the 16 noisy fits end above a profile point
+    est_all = np.asarray(res.estimates["B"])
+    for i in moved:
+        assert np.min(np.abs(values[i] - est_all[i])) == 0.0 and res.chi2[i] <= chi2_min[i] * (1 + 1e-12)
+    # delta_chi2 against chi2 recomputed by simulate and numpy at three profile points of seed 1,
+    # and at the true B for every noisy seed.
+    truth = _truth()
+    th1, thp = _noisy(truth, N_SEEDS, seed=3)
+    y = np.stack([th1, thp], axis=-1)
+    scale = np.asarray(NOISE)
+    pick = [40, 44, 52]
+    b = np.concatenate([values[1, pick], [B_TRUE]])
+    sim = np.asarray(jaxsim.simulate(jaxsim.Params.default(B=jnp.asarray(b)), G, t_final=T_FINAL).x[..., [0, 2]])
+    chi2_pts = np.sum(((sim[:3] - y[0]) / scale) ** 2, axis=(1, 2))
+    np.testing.assert_allclose((chi2_pts - chi2_min[1]) / res.sigma2[1], delta[1, pick], rtol=1e-7, atol=1e-7)
+    chi2_true = np.sum(((sim[3] - y) / scale) ** 2, axis=(1, 2))
+    d_true = (chi2_true - chi2_min[1:]) / res.sigma2[1:]
+    # The likelihood-ratio statistic at the truth is about chi^2(1) per seed (0.1 % / 99.9 %
+    # bounds of the sum; measured 6.9: conservative on data made by the fit's own model).
+    lo_b, hi_b = stats.chi2.ppf([0.001, 0.999], N_SEEDS)
+    assert lo_b < np.sum(np.maximum(d_true, 0.0)) < hi_b, np.sum(d_true)
+    # The interval: the outermost profile points within the 95 % threshold, interpolated
+    # towards the first point outside; it holds the estimate and, here, the truth as the
+    # statistic says it should.
+    q = 1.959963984540054**2
+    lo, hi = res.interval("B", kind="profile")
+    est = np.asarray(res.estimates["B"])
+    for i in range(1, N_SEEDS + 1):
+        inside = np.flatnonzero(delta[i] <= q)
+        a, z = inside[0], inside[-1]
+        assert values[i, a - 1] <= lo[i] <= values[i, a] and values[i, z] <= hi[i] <= values[i, z + 1]
+        assert lo[i] < est[i] < hi[i]
+    covered = (lo[1:] <= B_TRUE) & (B_TRUE <= hi[1:])
+    # The interval is the hull of the grid points within the threshold, the test its exact
+    # value at the truth: they may differ where the rough loss dips between grid points.
+    assert np.sum(covered != (d_true <= q)) <= 1
+    assert np.sum(covered) >= 13 and np.sum(d_true <= q) >= 13  # of 16 (binomial at 95 %: P(<= 12) = 0.7 %)
+    # The Wald interval; and with 2 gap crossings (fewer than 10) the default interval is
+    # the hull of both.
+    wl, wh = res.interval("B", kind="wald")
+    np.testing.assert_allclose((wh - est)[1:], 1.959963984540054 * np.asarray(res.std["B"])[1:], rtol=1e-9)
+    assert np.all(res.gap_crossings == 2)
+    al, ah = res.interval("B")
+    np.testing.assert_array_equal(al, np.minimum(lo, wl))
+    np.testing.assert_array_equal(ah, np.maximum(hi, wh))
+    with pytest.raises(ValueError, match="kind"):
+        res.interval("B", kind="bootstrap")
+    with pytest.raises(ValueError, match="not fitted"):
+        res.interval("K")
+    with pytest.raises(ValueError, match="level"):
+        res.interval("B", level=95)
+
+
+def test_profile_interval_reads_the_threshold_and_open_ends():
+    from jaxsim._identify import _profile_interval
+
+    s = np.linspace(-4.0, 4.0, 81)
+    values = 2.0 * np.exp(0.1 * s)  # log(value) = log 2 + 0.1 s
+    quadratic = s**2  # a quadratic loss: the interval is s = -+ 1.96 exactly, up to the chord
+    lo, hi = _profile_interval(values[None], quadratic[None], 1.96**2)
+    np.testing.assert_allclose(np.log([lo[0] / 2, hi[0] / 2]) / 0.1, [-1.96, 1.96], atol=2e-3)
+    # A staircase: the set's hull, whatever lies between.
+    stair = np.where(np.abs(s) < 1.0, 0.0, 10.0)
+    stair[np.abs(s - 2.0) < 0.05] = 1.0  # an isolated dip inside the threshold
+    lo, hi = _profile_interval(values[None], stair[None], 3.84)
+    assert 2.0 * np.exp(-0.1) < lo[0] < 2.0 * np.exp(-0.09) and 2.0 * np.exp(0.2) < hi[0] < 2.0 * np.exp(0.21)
+    # A loss flat to the end of the grid leaves that side open; a NaN profile has no interval.
+    flat = np.where(s < 0, 0.0, s**2)
+    lo, hi = _profile_interval(values[None], flat[None], 3.84)
+    assert lo[0] == 0.0 and np.isfinite(hi[0])
+    lo, hi = _profile_interval(values[None], np.full((1, 81), np.nan), 3.84)
+    assert np.isnan(lo[0]) and np.isnan(hi[0])
+
+
 # --- the forward-mode Jacobian against central differences -------------------------------------
 
 def _hold(params, theta=-0.5):
