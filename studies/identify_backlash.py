@@ -10,7 +10,9 @@ docs/identify.md discusses them):
 * ``benchmark``: true B in {0.05, 0.3, 1, 3} mm x noise on (theta1, theta_p) in
   {1e-4, 1e-3} x {1e-3, 1e-2} rad (all four combinations), then 4096-count encoder
   quantisation of both angles; 64 noise seeds per case, all on the batch axis of one
-  ``identify`` call. Bias and spread of B_hat, coverage of B_hat -+ 1.96 std, gap
+  ``identify`` call. Bias and spread of B_hat, coverage of identify's default 95 %
+  intervals (likelihood ratio with at least 10 gap crossings, else its hull with the
+  Wald interval), of the likelihood-ratio and of the Wald intervals B_hat -+ 1.96 std, gap
   crossings, run time. Figure: B_hat against B (log-log) with the intervals.
 * ``figure``: redraw the benchmark figure from ``benchmark_estimates.csv`` (seconds).
 * ``jacobian``: the Jacobian of the Gauss-Newton steps: the hard switch against the
@@ -146,16 +148,22 @@ def wilson(k, n, z=1.96):
 def case_stats(B, res, field="B"):
     """Bias, spread and coverage of the estimates of one field over the seeds."""
     est, std = np.asarray(res.estimates[field]), np.asarray(res.std[field])
-    covered = np.abs(est - B) <= 1.96 * std
+    lo, hi = res.interval(field)  # identify's default: likelihood ratio with >= 10 crossings, else the hull
+    covered = (lo <= B) & (B <= hi)
+    p_lo, p_hi = res.interval(field, kind="profile")
+    wald = np.abs(est - B) <= 1.96 * std
     k, n = int(covered.sum()), covered.size
-    lo, hi = wilson(k, n)
+    c_lo, c_hi = wilson(k, n)
     return {
         "bias_pct": 100 * (est.mean() / B - 1),
         "spread_pct": 100 * est.std(ddof=1) / B,
         "std_pct": 100 * np.median(std) / B,
         "spread_over_std": est.std(ddof=1) / np.median(std),
         "coverage_pct": 100 * k / n,
-        "coverage_ci": f"{100 * lo:.0f}-{100 * hi:.0f}",
+        "coverage_ci": f"{100 * c_lo:.0f}-{100 * c_hi:.0f}",
+        "coverage_profile_pct": 100 * np.mean((p_lo <= B) & (B <= p_hi)),
+        "coverage_wald_pct": 100 * np.mean(wald),
+        "from_profile_pct": 100 * np.mean(res.from_profile),
         "max_abs_err_pct": 100 * np.max(np.abs(est / B - 1)),
         "converged_pct": 100 * np.mean(res.converged),
         "est": est,
@@ -190,7 +198,8 @@ def benchmark(args, *, reference=None, truth_dt=DT, name="benchmark", noise_case
     rows, results = [], {}
     header = ["B [mm]", "noise theta1 [rad]", "noise theta_p [rad]", "gap crossings (entries)", "bias [%]",
               "spread [%]", "median std [%]", "spread / std", "coverage [%]", "coverage 95 % CI [%]",
-              "max abs err [%]", "converged [%]", "targets met", "run time [s]"]
+              "coverage likelihood ratio [%]", "coverage Wald [%]", "max abs err [%]", "converged [%]",
+              "moved by the profile [%]", "targets met", "run time [s]"]
     for i, B in enumerate(truths):
         truth = truth_run(B, t_final, reference, dt=truth_dt)
         crossings, entries = flank_crossings(truth.mode)
@@ -206,7 +215,8 @@ def benchmark(args, *, reference=None, truth_dt=DT, name="benchmark", noise_case
                 label = f"{B * 1e3:g}" if field == "B" else f"{B * 1e3:g} ({field})"
                 rows.append([label, s1, sp, f"{crossings} ({entries})", st["bias_pct"], st["spread_pct"],
                              st["std_pct"], st["spread_over_std"], st["coverage_pct"], st["coverage_ci"],
-                             st["max_abs_err_pct"], st["converged_pct"], "yes" if met else "no", round(wall, 1)])
+                             st["coverage_profile_pct"], st["coverage_wald_pct"], st["max_abs_err_pct"],
+                             st["converged_pct"], st["from_profile_pct"], "yes" if met else "no", round(wall, 1)])
                 results[(B, n1, np_, field)] = st
                 print(f"  {name}: B = {B * 1e3:g} mm, noise ({s1:g}, {sp:g}) rad, {field}: bias {st['bias_pct']:+.4f} %, "
                       f"spread {st['spread_pct']:.4f} %, median std {st['std_pct']:.4f} %, coverage "
