@@ -22,13 +22,12 @@ The pieces, in the order ``identify`` runs them:
 6. the Gauss-Newton covariance sigma^2 (J^T J)^-1 in log-parameter space, mapped to each
    field by the delta method, and the diagnostics an engineer needs to judge the fit;
 7. the likelihood-ratio profile of each field: the hard-switch loss on a grid of
-   -32 ... +32 standard deviations along the field's Gauss-Newton ridge, from which
-   ``IdentifyResult.interval`` reads the 95 % likelihood-ratio interval (calibrated on
-   the rough loss, where the Wald interval value -+ 1.96 std is not, once the data cross
-   the gap 10 times; with fewer crossings the default is the hull of both;
-   docs/identify.md); where a profile point
-   fits better than the Levenberg-Marquardt end point, the estimate moves there (and the
-   profile is taken again if it moved far).
+   -32 ... +32 standard deviations along the field's Gauss-Newton ridge. Where a profile
+   point fits better than the Levenberg-Marquardt end point, the estimate moves there
+   (and the profile is taken again if it moved far). ``IdentifyResult.interval`` reads
+   the 95 % likelihood-ratio interval from it: calibrated on the rough loss, where the
+   Wald interval value -+ 1.96 std is not, once the data cross the gap 10 times; with
+   fewer crossings the default is the hull of both (docs/identify.md, "Intervals").
 
 Batched data: ``measured.x`` may carry leading batch axes (repeated experiments sharing
 ``t`` and ``ref``, e.g. noise seeds); every dataset gets its own multi-start and its own
@@ -223,15 +222,15 @@ class IdentifyResult:
         fitted: the fitted simulation (hard model) at the measured sample times.
         residuals: (*batch, T, 2) simulated minus measured [theta1, theta_p] [rad].
         history: ``IdentifyHistory``.
-        profile: ``{field: {"values": (*batch, G) [SI], "delta_chi2": (*batch, G), "chi2_min"}}``, the
-            likelihood-ratio profile of each field (``None`` with ``profile=False``): at
+        profile: ``{field: {"values": (*batch, G) [SI], "delta_chi2": (*batch, G),
+            "chi2_min": (*batch,)}}``, the likelihood-ratio profile of each field
+            (``None`` with ``profile=False``): at
             G points ``PROFILE_GRID`` standard deviations from the estimate along the
             field's Gauss-Newton ridge (the other fitted fields at their conditional
             optimum of the local quadratic model, theta + s Cov[:, k] / std_k in
             log-parameters), the increase of the hard-switch residual sum of squares over
-            the lowest one found (estimate or profile point; ``"chi2_min"`` (*batch,)),
-            divided by sigma2.
-            ``interval`` reads its intervals from it.
+            the lowest one found (estimate or profile point: ``"chi2_min"``), divided by
+            sigma2. ``interval`` reads its intervals from it.
         from_profile: (*batch,) True where a profile point fitted better than the
             Levenberg-Marquardt end point, so that the estimate (and everything computed
             at it: std, residuals, fitted run) is that point.
