@@ -317,8 +317,16 @@ class IdentifyResult:
         hull = (np.fmin(lr[0], wald[0]), np.fmax(lr[1], wald[1]))
         if kind == "hull":
             return hull
-        rich = np.asarray(self.gap_crossings) >= PROFILE_MIN_CROSSINGS
+        rich = self.default_interval_kind() == "profile"
         return np.where(rich, lr[0], hull[0]), np.where(rich, lr[1], hull[1])
+
+    def default_interval_kind(self) -> np.ndarray:
+        """(*batch,) the kind ``interval(kind="auto")`` gives each dataset: ``"profile"`` with
+        at least ``PROFILE_MIN_CROSSINGS`` gap crossings, else ``"hull"``; ``"wald"``
+        without a profile."""
+        if self.profile is None:
+            return np.full(np.shape(self.gap_crossings), "wald")
+        return np.where(np.asarray(self.gap_crossings) >= PROFILE_MIN_CROSSINGS, "profile", "hull")
 
     def summary(self) -> dict:
         """The estimates and diagnostics as plain Python values (for JSON), unbatched data only."""
@@ -331,8 +339,7 @@ class IdentifyResult:
             "std": {k: f(v) for k, v in self.std.items()},
             "units": {k: PARAM_UNITS.get(k, "") for k in self.fit},
             "interval_95": {k: [f(a) for a in self.interval(k)] for k in self.fit},
-            "interval_95_kind": ("wald" if self.profile is None else
-                                 "profile" if int(self.gap_crossings) >= PROFILE_MIN_CROSSINGS else "hull"),
+            "interval_95_kind": str(self.default_interval_kind()),
             "interval_95_profile": ({k: [f(a) for a in self.interval(k, kind="profile")] for k in self.fit}
                                     if self.profile is not None else None),
             "interval_95_wald": {k: [f(a) for a in self.interval(k, kind="wald")] for k in self.fit},

@@ -148,9 +148,8 @@ def wilson(k, n, z=1.96):
 def case_stats(B, res, field="B"):
     """Bias, spread and coverage of the estimates of one field over the seeds."""
     est, std = np.asarray(res.estimates[field]), np.asarray(res.std[field])
-    lo, hi = res.interval(field)  # identify's default: likelihood ratio with >= 10 crossings, else the hull
-    covered = (lo <= B) & (B <= hi)
-    p_lo, p_hi = res.interval(field, kind="profile")
+    holds = lambda iv: (iv[0] <= B) & (B <= iv[1])
+    covered = holds(res.interval(field))  # identify's default: likelihood ratio with >= 10 crossings, else the hull
     wald = np.abs(est - B) <= 1.96 * std
     k, n = int(covered.sum()), covered.size
     c_lo, c_hi = wilson(k, n)
@@ -161,7 +160,7 @@ def case_stats(B, res, field="B"):
         "spread_over_std": est.std(ddof=1) / np.median(std),
         "coverage_pct": 100 * k / n,
         "coverage_ci": f"{100 * c_lo:.0f}-{100 * c_hi:.0f}",
-        "coverage_profile_pct": 100 * np.mean((p_lo <= B) & (B <= p_hi)),
+        "coverage_profile_pct": 100 * np.mean(holds(res.interval(field, kind="profile"))),
         "coverage_wald_pct": 100 * np.mean(wald),
         "from_profile_pct": 100 * np.mean(res.from_profile),
         "max_abs_err_pct": 100 * np.max(np.abs(est / B - 1)),

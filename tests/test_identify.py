@@ -181,7 +181,7 @@ def test_profile_is_the_loss_and_its_intervals_hold_their_level():
     # the hull of both.
     wl, wh = res.interval("B", kind="wald")
     np.testing.assert_allclose((wh - est)[1:], 1.959963984540054 * np.asarray(res.std["B"])[1:], rtol=1e-9)
-    assert np.all(res.gap_crossings == 2)
+    assert np.all(res.gap_crossings == 2) and np.all(res.default_interval_kind() == "hull")
     al, ah = res.interval("B")
     np.testing.assert_array_equal(al, np.minimum(lo, wl))
     np.testing.assert_array_equal(ah, np.maximum(hi, wh))
