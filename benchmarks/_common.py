@@ -12,6 +12,9 @@ leaves explicitly) and provides:
   the result, minimum (and median) over repeats after one warm-up;
 * ``compile_and_time(fn, *args)``: lowering, compile and run time of a jitted function,
   measured separately through JAX's ahead-of-time API;
+* ``time_interleaved(calls, rounds)``: ``time_call`` for several calls whose ratios are
+  quoted, timed in alternation (round after round), so a slow spell of the shared machine
+  lands on all of them rather than on one;
 * ``default_scenario(batch, dtype)``: the benchmarks' workload (see its docstring);
 * ``write_results(name, payload, out_dir)``: JSON (everything) + Markdown (tables).
 """
@@ -242,6 +245,33 @@ def time_call(fn: Callable[[], Any], repeats: int = 5, *, warmup: int = 1) -> di
     # well below that count means the run waited for cores other processes held.
     return {"min_s": times[best], "median_s": statistics.median(times), "cpu_s": cpu[best],
             "repeats": len(times), "times_s": [round(t, 6) for t in times]}
+
+
+def time_interleaved(calls: dict[str, Callable[[], Any]], rounds: int = 5, *, warmup: int = 1) -> dict[str, dict]:
+    """``time_call`` for each of ``calls``, timed in alternation: round r times every call once.
+
+    Ratios between calls timed one block after another move with the machine's load (a
+    slow minute lands on one of them); in alternation each call's minimum comes from the
+    same spells. Returns ``{name: time_call's dict}``.
+    """
+    for fn in calls.values():
+        for _ in range(warmup):
+            block(fn())
+    times: dict[str, list] = {k: [] for k in calls}
+    cpu: dict[str, list] = {k: [] for k in calls}
+    for _ in range(max(1, rounds)):
+        for k, fn in calls.items():
+            c0 = time.process_time()
+            t0 = time.perf_counter()
+            block(fn())
+            times[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
+    out = {}
+    for k, ts in times.items():
+        best = int(np.argmin(ts))
+        out[k] = {"min_s": ts[best], "median_s": statistics.median(ts), "cpu_s": cpu[k][best], "repeats": len(ts),
+                  "times_s": [round(t, 6) for t in ts]}
+    return out
 
 
 def compile_and_time(fn: Callable, *args: Any, repeats: int = 5, warmup: int = 1) -> dict[str, Any]:

@@ -3,7 +3,8 @@
 Workload: the default scenario (``_common.default_scenario``: preset, gain sweep over the
 batch, paper reference, 20 s at dt = 1 ms, 20 000 RK4 steps), float64, the default
 device setup (one host device per core). Measured in one process, each call compiled
-ahead of time and timed as the minimum over repeats:
+ahead of time, then all of them timed in alternation, round after round (the minimum
+over the rounds; alternating keeps a slow spell of the shared machine off the ratios):
 
 * ``simulate(..., save_every=n)``: the final state only, the floor every metric path is
   compared with;
@@ -20,7 +21,9 @@ Then, each in a child process (its own peak RSS, compile included): ``evaluate``
 the Monte Carlo definition, 1024 samples, one controller) against a bare process that
 only simulates the same 1024 parameter sets to the final state: first cold (no
 compilation cache), then warm (``jaxsim.enable_compilation_cache`` in a fresh folder, the
-second of two identical processes: what the command line does on a rerun).
+processes after the first that fills it: what the command line does on a rerun). The
+sweep and bare processes alternate, ``process_repeats`` of each, and each figure is the
+fastest of its repeats.
 
     python benchmarks/bench_evaluate.py            # full sizes (~5 min on 2 cores)
     python benchmarks/bench_evaluate.py --smoke
@@ -33,8 +36,8 @@ import sys
 import time
 from pathlib import Path
 
-FULL = dict(batch=1024, t_final=20.0, repeats=3, rss_batch=4096, sweep_n=1024, scipy_runs=2)
-SMOKE = dict(batch=16, t_final=0.05, repeats=1, rss_batch=32, sweep_n=16, scipy_runs=1)
+FULL = dict(batch=1024, t_final=20.0, repeats=5, rss_batch=4096, sweep_n=1024, scipy_runs=2, process_repeats=3)
+SMOKE = dict(batch=16, t_final=0.05, repeats=1, rss_batch=32, sweep_n=16, scipy_runs=1, process_repeats=1)
 
 
 def child(what: str, cfg: dict) -> dict:
@@ -115,21 +118,35 @@ def main(argv=None) -> dict:
     segs = jaxsim.reference_segments(ref, tf)  # static segment starts: summarize under jit
     rows = []
 
-    def add(label, fn):
-        C.say(f"{label} ...")
-        r = C.compile_and_time(fn, params, gains, repeats=cfg["repeats"])
-        out = r.pop("compiled")(params, gains)
-        rows.append({"path": label, "batch": b, "steps": n, "run_s": r["min_s"], "compile_s": r["compile_s"],
-                     "steps_per_s": b * n / r["min_s"], "cpu_over_wall": r["cpu_s"] / r["min_s"]})
-        return out
+    compiled = {}
 
-    final = add("simulate, final state only",
-                lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=n).x[..., -1, 0])
-    every = add("evaluate, every metric", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT))
-    only = add("evaluate, rmse only", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT, metrics=["rmse"]))
+    def add(label, fn):
+        C.say(f"{label}: compiling ...")
+        jitted = jax.jit(fn)
+        t0 = time.perf_counter()
+        lowered = jitted.lower(params, gains)
+        t1 = time.perf_counter()
+        compiled[label] = lowered.compile()
+        rows.append({"path": label, "batch": b, "steps": n, "compile_s": time.perf_counter() - t1,
+                     "lower_s": t1 - t0})
+
+    add("simulate, final state only",
+        lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=n).x[..., -1, 0])
+    add("evaluate, every metric", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT))
+    add("evaluate, rmse only", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT, metrics=["rmse"]))
     add("simulate, save_every=1", lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1).x)
-    full = add("simulate save_every=1 + summarize",
-               lambda p, g: jaxsim.summarize(jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1), segs))
+    add("simulate save_every=1 + summarize",
+        lambda p, g: jaxsim.summarize(jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1), segs))
+    C.say(f"timing the {len(rows)} paths in alternation, {cfg['repeats']} rounds ...")
+    timed = C.time_interleaved({k: (lambda c=c: c(params, gains)) for k, c in compiled.items()}, cfg["repeats"])
+    for r in rows:
+        t = timed[r["path"]]
+        r.update(run_s=t["min_s"], median_s=t["median_s"], steps_per_s=b * n / t["min_s"],
+                 cpu_over_wall=t["cpu_s"] / t["min_s"])
+    every = compiled["evaluate, every metric"](params, gains)
+    only = compiled["evaluate, rmse only"](params, gains)
+    full = compiled["simulate save_every=1 + summarize"](params, gains)
+    compiled.clear()  # the programs (and their buffers) are not needed after this
     base = rows[0]["run_s"]
     for r in rows:
         r["over_final_state"] = r["run_s"] / base
@@ -143,7 +160,6 @@ def main(argv=None) -> dict:
             diffs.append(float(np.max(np.abs(a[ok] - f[ok]) / np.maximum(1.0, np.abs(f[ok])))))
     agree = max(diffs)
     np.testing.assert_array_equal(np.asarray(only["rmse"]), np.asarray(every["rmse"]))
-    del final
 
     C.say("scipy loop (LSODA rtol 1e-5) ...")
     import _scipy_loop
@@ -167,19 +183,33 @@ def main(argv=None) -> dict:
 
     cold = dict(os.environ, JAXSIM_CACHE_DIR="off")
     rss = C.run_child(__file__, "evaluate_rss", cfg_name, env=cold)
-    sweep = C.run_child(__file__, "sweep", cfg_name, env=cold)
-    bare = C.run_child(__file__, "bare", cfg_name, env=cold)
+    k = cfg["process_repeats"]
+
+    def fastest(runs):
+        best = dict(min(runs, key=lambda r: r["wall_s"]))
+        best["walls_s"] = [round(r["wall_s"], 3) for r in runs]
+        return best
+
+    def alternate(envs):  # k processes of each kind, sweep and bare in turn
+        runs = {what: [] for what in envs}
+        for _ in range(k):
+            for what, env in envs.items():
+                runs[what].append(C.run_child(__file__, what, cfg_name, env=env))
+        return {what: fastest(r) for what, r in runs.items()}
+
+    got = alternate({"sweep": cold, "bare": cold})
+    sweep, bare = got["sweep"], got["bare"]
     procs = [{"process": f"evaluate, every metric, batch {rss['batch']}", **rss},
              {"process": f"run_sweep, Monte Carlo, {sweep['rows']} samples", **sweep},
              {"process": f"bare simulate, the same {bare['rows']} parameter sets", **bare}]
     warm = {}
-    if not args.smoke:  # each warm figure: the second of two processes sharing a fresh cache folder
-        for what in ("sweep", "bare"):
-            with tempfile.TemporaryDirectory() as cache:
-                env = dict(os.environ, JAXSIM_CACHE_DIR=cache)
-                first = C.run_child(__file__, what, cfg_name, env=env)
-                warm[what] = C.run_child(__file__, what, cfg_name, env=env)
-                warm[what]["first_wall_s"] = first["wall_s"]
+    if not args.smoke:  # warm: the processes after the first, which fills a fresh cache folder
+        with tempfile.TemporaryDirectory() as c1, tempfile.TemporaryDirectory() as c2:
+            envs = {"sweep": dict(os.environ, JAXSIM_CACHE_DIR=c1), "bare": dict(os.environ, JAXSIM_CACHE_DIR=c2)}
+            first = {what: C.run_child(__file__, what, cfg_name, env=env) for what, env in envs.items()}
+            warm = alternate(envs)
+            for what in warm:
+                warm[what]["first_wall_s"] = first[what]["wall_s"]
         procs += [{"process": "run_sweep, warm compilation cache", **warm["sweep"]},
                   {"process": "bare simulate, warm compilation cache", **warm["bare"]}]
     summary = {
@@ -198,12 +228,13 @@ def main(argv=None) -> dict:
         "dtype": "float64",
     }
     md = (f"Default scenario, float64, {summary['devices']} host device(s); batch {b}, {n} steps unless noted; "
-          "compiled ahead of time, run time = minimum over repeats; ratios are to the final-state simulate "
-          "measured in this run.\n\n"
-          + C.md_table(rows, ["path", "batch", "steps", "run_s", "compile_s", "steps_per_s", "cpu_over_wall",
+          f"compiled ahead of time, then timed in alternation ({cfg['repeats']} rounds): run_s the fastest "
+          "round, median_s the median; ratios are to the final-state simulate measured in this run.\n\n"
+          + C.md_table(rows, ["path", "batch", "steps", "run_s", "median_s", "compile_s", "steps_per_s", "cpu_over_wall",
                               "over_final_state", "sims_per_s"])
-          + "\nWhole processes (imports and compiles included):\n\n"
-          + C.md_table(procs, ["process", "wall_s", "first_wall_s", "peak_rss_mib"])
+          + f"\nWhole processes (imports and compiles included; the sweep and bare processes alternate, {k} of "
+          "each, wall_s the fastest, walls_s all of them):\n\n"
+          + C.md_table(procs, ["process", "wall_s", "walls_s", "first_wall_s", "peak_rss_mib"])
           + "\nSummary: " + json.dumps(summary, default=str) + "\n")
     payload = {"smoke": bool(args.smoke), "config": cfg, "rows": rows, "processes": procs, "summary": summary}
     C.write_results("bench_evaluate", payload, args.out, md)

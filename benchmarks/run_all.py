@@ -84,7 +84,12 @@ def summarize(out: Path) -> str:
                      "whole process, compile included"))
         rows.append(("sweep process / bare simulating process, 1024 x 20 s", "<= 1.5x",
                      f"{m['sweep_process_over_bare_process']:.2f}x", m["sweep_process_over_bare_process"] <= 1.5,
-                     "wall time of whole processes, imports and compiles included"))
+                     "wall time of whole processes, imports and compiles included, no compilation cache; the "
+                     "fastest of alternating processes"))
+        if m.get("sweep_process_over_bare_process_warm_cache") is not None:
+            w = m["sweep_process_over_bare_process_warm_cache"]
+            rows.append(("the same, warm compilation cache (a rerun of the command line)", "<= 1.5x", f"{w:.2f}x",
+                         w <= 1.5, "both processes load their programs from a cache folder the first run filled"))
         sw = data.get("bench_sweep")
         study = {r["cpu_devices"]: r["wall_s"] for r in (sw or {}).get("study", [])}
         if 1 in study and 2 in study:
