@@ -118,25 +118,32 @@ def streamed(args) -> dict:
     runs = [(b, cfg["t_final"]) for b in cfg["batches"]]
     runs += [(cfg["horizon_batch"], h) for h in cfg["horizons"] if (cfg["horizon_batch"], h) not in runs]
     for batch, t_final in runs:
-        fwd = fwd_cpu = None
+        # Every kind compiled first, then all timed in alternation (C.time_interleaved), so
+        # that the ratios to the forward run are taken under the same spells of load.
+        compiled, compile_s, args_of = {}, {}, {}
         for kind in cfg["kinds"]:
             f, a = _streamed_fn(kind, batch, t_final)
             t0 = time.perf_counter()
-            compiled = f.lower(*a).compile()
-            t_compile = time.perf_counter() - t0
-            r = C.time_call(lambda: compiled(*a), repeats)
-            fwd = r["min_s"] if kind == "forward" else fwd
-            fwd_cpu = r["cpu_s"] if kind == "forward" else fwd_cpu
+            compiled[kind] = f.lower(*a).compile()
+            compile_s[kind] = time.perf_counter() - t0
+            args_of[kind] = a
+        timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats)
+        fwd, fwd_cpu = timed["forward"]["min_s"], timed["forward"]["cpu_s"]
+        for kind in cfg["kinds"]:
+            r = timed[kind]
             rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
-                         "run_s": r["min_s"], "over_forward": r["min_s"] / fwd, "cpu_s": r["cpu_s"],
-                         "cpu_over_forward": r["cpu_s"] / fwd_cpu, "compile_s": t_compile,
-                         **_memory(compiled)})
+                         "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd,
+                         "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd_cpu,
+                         "compile_s": compile_s[kind], **_memory(compiled[kind])})
             C.say(rows[-1])
+        compiled.clear()
     md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
           "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
           "float64, dt = 1 ms. reverse, adjoint: the hand-written adjoint (`gradient=\"adjoint\"`, the tuners' "
           "default); + switch times: the same with the mesh switches' saltation term (`switch_times=True`); "
-          "reverse / reverse, checkpoint / forward mode: JAX's own derivatives. run_s: the fastest of the timed calls (wall); cpu_s: its process CPU time; "
+          "reverse / reverse, checkpoint / forward mode: JAX's own derivatives. Every kind of a batch and horizon is "
+          "compiled first, then all are timed in alternation, round after round. run_s: the fastest round (wall); "
+          "median_s: the median; cpu_s: the fastest round's process CPU time; "
           "over_forward: run time over the forward run's at the same batch and horizon; compile_s: "
           "lowering and compiling the jitted function (wall).\n\n"
           + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "cpu_s", "cpu_over_forward",

@@ -6,7 +6,9 @@ being derived by JAX:
 
 * the forward pass is the closed loop of ``simulate`` (the same operations, RK4 only),
   summing (theta1 - r)^2 over the saved samples and storing the state at the start of
-  every segment of about sqrt(n_steps) steps: memory O(sqrt(T) batch);
+  every segment of about sqrt(n_steps) steps, shorter for large batches so that a
+  segment's replayed states stay in the cache (``_segments``): memory O(sqrt(T) batch),
+  or up to ``CHECKPOINT_BYTES`` per block of lanes where that is more;
 * the backward pass walks the segments from the last: it recomputes a segment's states
   from its checkpoint, then steps the adjoint lambda back through it with the transposed
   RK4 step (``_step_vjp``), whose vector-field transpose (``_field_vjp``) is written as
@@ -99,6 +101,7 @@ class Context(NamedTuple):
     has_flag: bool
     estimates: bool  # the controller detects its mode with its own B_hat (Gains.B_hat)
     switch_times: bool = False  # add the switching times' sensitivity (``_switch_jump``)
+    state_bytes: int = 0  # one state of the block's lanes [bytes]: sets the checkpoint layout (``_segments``)
 
 
 class _Inputs(NamedTuple):
@@ -145,7 +148,7 @@ class _Schedule(NamedTuple):
 
 
 def _schedule(ctx, aux: _Inputs) -> _Schedule:
-    per, n_seg = _segments(ctx.n_steps)
+    per, n_seg = _segments(ctx.n_steps, ctx.state_bytes)
     total = per * n_seg
     k = jnp.arange(total + 1)
     t = k * aux.dt
@@ -476,16 +479,43 @@ def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs, salt=None):
     return lam_prev, gains, sum(p[2] for p in parts), sum(p[3] for p in parts)
 
 
-def _segments(n_steps: int) -> tuple[int, int]:
-    """(steps per segment, segments), each about sqrt(n_steps): the checkpoint layout.
+# The checkpoint layout (``_segments``): a segment's replayed states, which the backward
+# pass writes and then reads in reverse, are kept within REPLAY_BYTES so that they stay in
+# the cache; the checkpoints this takes are kept within CHECKPOINT_BYTES (beyond it the
+# segments lengthen again, up to the sqrt(n) layout).
+REPLAY_BYTES = 3 << 19  # 1.5 MiB
+CHECKPOINT_BYTES = 64 << 20
 
-    A divisor of n_steps near its square root when there is one (20 000 steps: 160
-    segments of 125), so that no step is masked; otherwise ceil(sqrt(n)) steps per
-    segment, the last one partly masked.
+
+def _segments(n_steps: int, state_bytes: int = 0) -> tuple[int, int]:
+    """(steps per segment, segments): the checkpoint layout.
+
+    ``state_bytes``: the size of one closed-loop state of the block's lanes (8 x lanes x
+    itemsize); 0 gives the plain sqrt(n) layout. The length is about sqrt(n_steps) where a
+    segment's replayed states fit in ``REPLAY_BYTES`` (small batches: the fewest loop
+    iterations for O(sqrt(T)) memory), and shorter where they would not, down to what
+    ``CHECKPOINT_BYTES`` of checkpoints allow. Measured, value-and-gradient of the tuning
+    loss on the 2-core AMD EPYC, every layout in one process, timed in alternation: 4096
+    lanes over 2 s (2048 per device), 1.098 s with 10 steps per segment and 1.151 s with
+    16 against 1.258 s with the sqrt layout's 40 (medians 1.24, 1.28 and 1.40 s; in an
+    earlier run 0.886, 0.860 and 0.957 s); 1024 lanes over 20 s, 2.31-2.33 s with 25-50
+    steps against 2.43 s with 125; 256 lanes, no change; 16 lanes over 8 s, 1.4x slower
+    with 10-16 steps than with 80 (the loop's own cost per segment), hence the sqrt
+    length wherever the states fit.
+
+    The length is a divisor of n_steps when one lies within a factor of 2 below the
+    target (20 000 steps: 160 segments of 125), so that no step is masked; otherwise the
+    target itself, the last segment partly masked.
     """
     root = math.isqrt(n_steps)
-    divisor = max(d for d in range(1, root + 1) if n_steps % d == 0)
-    per = divisor if 2 * divisor >= root else root + (root * root < n_steps)
+    target, fallback = root, root + (root * root < n_steps)  # the sqrt layout; ceil(sqrt(n)) without a divisor
+    if state_bytes > 0:
+        fits = max(4, REPLAY_BYTES // state_bytes)
+        floor = -(-n_steps * state_bytes // CHECKPOINT_BYTES)  # the fewest steps per segment the budget allows
+        if max(fits, floor) < root:
+            target = fallback = max(fits, floor)
+    divisor = max(d for d in range(1, target + 1) if n_steps % d == 0)
+    per = divisor if 2 * divisor >= target else fallback
     return per, -(-n_steps // per)
 
 
@@ -667,7 +697,7 @@ class AdjointObserver:
                       friction=friction, piecewise=bool(reference.piecewise_constant),
                       d_piecewise=d_in is not None and bool(d_in.piecewise_constant),
                       has_disturbance=d_in is not None, has_flag=drive_only is not None, estimates=estimates,
-                      switch_times=self.switch_times)
+                      switch_times=self.switch_times, state_bytes=int(np.prod(z0.shape)) * z0.dtype.itemsize)
         aux = _Inputs(dt=dt, threshold=threshold, reference=reference, disturbance=d_in, drive_only=drive_only)
         sse, bad = tracking_sse(ctx, g_in, p_in, z0, aux)
         return dict(sse=sse, diverged=bad)

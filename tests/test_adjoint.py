@@ -63,6 +63,28 @@ def test_switched_clamp_through_saturation_switches_and_divergence():
     _check(out, names)
 
 
+def test_cache_sized_segments_for_large_blocks(monkeypatch):
+    """The layout of a large block (segments shortened so that their replayed states stay
+    in the cache): here forced by a 1-byte budget, 211 steps (prime: no divisor, the last
+    of 53 segments of 4 steps partly masked), against JAX's derivatives."""
+    from jaxsim import _adjoint
+
+    assert _adjoint._segments(2000, 8 * 2048 * 8) == (10, 200)  # 4096 lanes on 2 devices, float64
+    per, n_seg = _adjoint._segments(20000, 8 * 2048 * 8)  # the checkpoints' budget lengthens them
+    assert n_seg * 8 * 2048 * 8 <= _adjoint.CHECKPOINT_BYTES and per * n_seg >= 20000 and per < 141
+    assert _adjoint._segments(20000, 8 * 16 * 8) == _adjoint._segments(20000) == (125, 160)  # small: sqrt
+    used = []
+    plain = _adjoint._segments
+    monkeypatch.setattr(_adjoint, "REPLAY_BYTES", 1)
+    monkeypatch.setattr(_adjoint, "_segments", lambda n, b=0: used.append(plain(n, b)) or used[-1])
+    p = dataclasses.replace(Params.default(), B=jnp.array([1e-4, 3e-4, 2e-4]), V_max_d=jnp.array([24.0, 3.0, 24.0]))
+    names = ("kp", "ki", "kd", "N")
+    out = _vjps(p, Gains.default(), jnp.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]), jnp.array([1.0, 0.7, 1.3]), names,
+                t_final=0.211)
+    assert (4, 53) in used
+    _check(out, names)
+
+
 def test_back_calculation_drive_only_friction_disturbance_and_save_every():
     p = dataclasses.replace(Params.default(), B=jnp.array([5e-5, 2e-4, 4e-4]), V_max_d=6.0, b1=2e-3, Tc1=5e-3,
                             Tcp=1e-3, bp=1e-4)
