@@ -181,8 +181,9 @@ def main(argv=None) -> dict:
 
     timing = []
     for batch in cfg["time_batches"]:
+        # Every kind compiled first, then the runnable ones timed in alternation.
         params, gains = C.default_scenario(batch, "float64")
-        fwd = None
+        rows, runnable = [], {}
         for kind in kinds:
             compiled = jax.jit(_fn(kind, cfg["t_final"])).lower(params, gains).compile()
             mem = _memory(compiled)
@@ -191,17 +192,21 @@ def main(argv=None) -> dict:
             if mem.get("temp_mib", 0) > args.max_temp_gib * 1024:
                 row["note"] = f"not run: {mem['temp_mib'] / 1024:.1f} GiB of temporaries (> {args.max_temp_gib} GiB)"
             else:
-                r = C.time_call(lambda: compiled(params, gains), repeats)
-                row["run_s"] = r["min_s"]
-                if kind == "forward":
-                    fwd = r["min_s"]
-                row["over_forward"] = r["min_s"] / fwd
+                runnable[kind] = lambda c=compiled: c(params, gains)
+            rows.append(row)
+        timed = C.time_interleaved(runnable, repeats)
+        for row in rows:
+            if row["kind"] in timed:
+                row["run_s"] = timed[row["kind"]]["min_s"]
+                row["over_forward"] = row["run_s"] / timed["forward"]["min_s"]
             timing.append(row)
             C.say(row)
+        runnable.clear()
     at_largest = {r["kind"]: r.get("over_forward") for r in timing if r["batch"] == cfg["time_batches"][-1]}
     summary = {"batch": cfg["time_batches"][-1], "grad_over_forward": at_largest}
     md = ("Value-and-gradient of the mean RMSE w.r.t. the gains vs the forward run, float64, "
-          f"{round(cfg['t_final'] / C.DT)} steps. Memory: XLA's buffer assignment (temporaries, arguments, outputs). "
+          f"{round(cfg['t_final'] / C.DT)} steps; the kinds of a batch timed in alternation, run_s the fastest of "
+          f"{repeats} rounds. Memory: XLA's buffer assignment (temporaries, arguments, outputs). "
           "kernels_per_step: XLA fusions in the largest loop body (for the gradient, the reverse step), each of "
           "which streams the batch through memory once: on XLA's CPU backend the time per step grows with it.\n\n"
           + C.md_table(timing, ["batch", "kind", "run_s", "over_forward", "kernels_per_step", "temp_mib", "total_mib",
