@@ -10,8 +10,8 @@ leaves explicitly) and provides:
   units x 2 x clock, with every factor spelled out;
 * ``time_call(fn, repeats)``: wall time of a call that returns JAX arrays, blocking on
   the result, minimum (and median) over repeats after one warm-up;
-* ``compile_and_time(fn, *args)``: lowering, compile and run time of a jitted function,
-  measured separately through JAX's ahead-of-time API;
+* ``lower_and_compile(fn, *args)``, ``compile_and_time(fn, *args)``: lowering, compile
+  (and run) time of a jitted function, measured separately through JAX's ahead-of-time API;
 * ``time_interleaved(calls, rounds)``: ``time_call`` for several calls whose ratios are
   quoted, timed in alternation (round after round), so a slow spell of the shared machine
   lands on all of them rather than on one;
@@ -231,20 +231,7 @@ def time_call(fn: Callable[[], Any], repeats: int = 5, *, warmup: int = 1) -> di
     number to quote (the least disturbed by other processes); the median is kept too, and
     the process CPU time of the fastest repeat (``cpu_s``, all threads).
     """
-    for _ in range(warmup):
-        block(fn())
-    times, cpu = [], []
-    for _ in range(max(1, repeats)):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        block(fn())
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    best = int(np.argmin(times))
-    # cpu_s / min_s ~ the number of cores kept busy (XLA splits large kernels over threads);
-    # well below that count means the run waited for cores other processes held.
-    return {"min_s": times[best], "median_s": statistics.median(times), "cpu_s": cpu[best],
-            "repeats": len(times), "times_s": [round(t, 6) for t in times]}
+    return time_interleaved({"call": fn}, repeats, warmup=warmup)["call"]
 
 
 def time_interleaved(calls: dict[str, Callable[[], Any]], rounds: int = 5, *, warmup: int = 1) -> dict[str, dict]:
@@ -269,25 +256,36 @@ def time_interleaved(calls: dict[str, Callable[[], Any]], rounds: int = 5, *, wa
     out = {}
     for k, ts in times.items():
         best = int(np.argmin(ts))
+        # cpu_s / min_s ~ the number of cores kept busy (XLA splits large kernels over threads);
+        # well below that count means the run waited for cores other processes held.
         out[k] = {"min_s": ts[best], "median_s": statistics.median(ts), "cpu_s": cpu[k][best], "repeats": len(ts),
                   "times_s": [round(t, 6) for t in ts]}
     return out
 
 
-def compile_and_time(fn: Callable, *args: Any, repeats: int = 5, warmup: int = 1) -> dict[str, Any]:
-    """Trace + lower, compile and run times of ``jax.jit(fn)(*args)``, measured apart.
+def lower_and_compile(fn: Callable, *args: Any) -> tuple[Any, float, float]:
+    """``(compiled, lower_s, compile_s)`` of ``fn`` (jitted here unless it is already) for ``args``.
 
-    Uses the ahead-of-time API (``jit(fn).lower(*args).compile()``), so the compile time
-    excludes the run and the run time excludes tracing and dispatch of a new shape.
+    Through the ahead-of-time API (``jit(fn).lower(*args).compile()``): ``lower_s`` is the
+    tracing and lowering, ``compile_s`` XLA's compile alone.
     """
-    jitted = jax.jit(fn)
+    jitted = fn if hasattr(fn, "lower") else jax.jit(fn)
     t0 = time.perf_counter()
     lowered = jitted.lower(*args)
     t1 = time.perf_counter()
     compiled = lowered.compile()
-    t2 = time.perf_counter()
+    return compiled, t1 - t0, time.perf_counter() - t1
+
+
+def compile_and_time(fn: Callable, *args: Any, repeats: int = 5, warmup: int = 1) -> dict[str, Any]:
+    """Trace + lower, compile and run times of ``jax.jit(fn)(*args)``, measured apart.
+
+    Uses the ahead-of-time API (``lower_and_compile``), so the compile time excludes the
+    run and the run time excludes tracing and dispatch of a new shape.
+    """
+    compiled, lower_s, compile_s = lower_and_compile(fn, *args)
     run = time_call(lambda: compiled(*args), repeats, warmup=warmup)
-    return {"lower_s": t1 - t0, "compile_s": t2 - t1, **run, "compiled": compiled}
+    return {"lower_s": lower_s, "compile_s": compile_s, **run, "compiled": compiled}
 
 
 # --------------------------------------------------------------------------------------

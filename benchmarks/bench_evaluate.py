@@ -122,13 +122,8 @@ def main(argv=None) -> dict:
 
     def add(label, fn):
         C.say(f"{label}: compiling ...")
-        jitted = jax.jit(fn)
-        t0 = time.perf_counter()
-        lowered = jitted.lower(params, gains)
-        t1 = time.perf_counter()
-        compiled[label] = lowered.compile()
-        rows.append({"path": label, "batch": b, "steps": n, "compile_s": time.perf_counter() - t1,
-                     "lower_s": t1 - t0})
+        compiled[label], lower_s, compile_s = C.lower_and_compile(fn, params, gains)
+        rows.append({"path": label, "batch": b, "steps": n, "compile_s": compile_s, "lower_s": lower_s})
 
     add("simulate, final state only",
         lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=n).x[..., -1, 0])

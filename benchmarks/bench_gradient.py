@@ -110,8 +110,6 @@ def _vg_out(out):
 
 
 def streamed(args) -> dict:
-    import time
-
     cfg = STREAMED_SMOKE if args.smoke else STREAMED
     repeats = args.repeats or cfg["repeats"]
     rows = []
@@ -123,9 +121,8 @@ def streamed(args) -> dict:
         compiled, compile_s, args_of = {}, {}, {}
         for kind in cfg["kinds"]:
             f, a = _streamed_fn(kind, batch, t_final)
-            t0 = time.perf_counter()
-            compiled[kind] = f.lower(*a).compile()
-            compile_s[kind] = time.perf_counter() - t0
+            compiled[kind], lower_s, xla_s = C.lower_and_compile(f, *a)
+            compile_s[kind] = lower_s + xla_s  # lowering and compiling, as the table says
             args_of[kind] = a
         timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats)
         fwd, fwd_cpu = timed["forward"]["min_s"], timed["forward"]["cpu_s"]
