@@ -210,10 +210,10 @@ def run(args: argparse.Namespace) -> int:
     path = os.path.join(args.out, "identify.json")
     with open(path, "w") as fh:
         json.dump(summary, fh, indent=1)
+    kind = {"profile": "likelihood ratio", "hull": "hull of likelihood ratio and Wald",
+            "wald": "Wald"}[summary["interval_95_kind"]]
     for k in result.fit:
         lo, hi = summary["interval_95"][k]
-        kind = {"profile": "likelihood ratio", "hull": "hull of likelihood ratio and Wald",
-                "wald": "Wald"}[summary["interval_95_kind"]]
         print(f"  {k} = {summary['estimates'][k]:.6g} ± {summary['std'][k]:.3g} {summary['units'][k]} "
               f"(95 %, {kind}: {lo:.6g} to {hi:.6g})")
     print(f"  loss {summary['loss']:.4g}, residual RMS theta1 {summary['residual_rms_rad']['theta1']:.3g} rad, "

@@ -1052,8 +1052,9 @@ def identify(
         chunk = n_start  # the screen's batch of D x S runs: its compiled program serves here
         for attempt in range(2):
             lv_grid, chi2_grid = [], []
+            std_now = np.sqrt(np.maximum(np.einsum("mii->mi", cov), 0.0))  # (D, p) at the current estimate
             for j in range(p):
-                sd = np.sqrt(np.maximum(cov[:, j, j], 0.0))
+                sd = std_now[:, j]
                 ok = np.isfinite(sd) & (sd > 0)
                 ridge = np.where(ok[:, None], cov[:, :, j] / np.where(ok, sd, 1.0)[:, None], 0.0)  # (D, p)
                 pts = lv_best[:, None, :] + PROFILE_GRID[None, :, None] * ridge[:, None, :]  # (D, G, p)
@@ -1066,8 +1067,7 @@ def identify(
             if not better.any():
                 break
             lv_new = np.where(better[:, None], grid_lv[np.arange(d), best], lv_best)
-            std_log_old = np.sqrt(np.maximum(np.einsum("mii->mi", cov), 0.0))
-            far = np.any(np.abs(lv_new - lv_best) > PROFILE_RECENTRE * std_log_old, axis=1) & better
+            far = np.any(np.abs(lv_new - lv_best) > PROFILE_RECENTRE * std_now, axis=1) & better
             lv_best, moved = lv_new, moved | better
             final, cov = at(lv_best)
             if attempt == 1 or not far.any():
