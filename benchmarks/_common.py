@@ -234,16 +234,24 @@ def time_call(fn: Callable[[], Any], repeats: int = 5, *, warmup: int = 1) -> di
     return time_interleaved({"call": fn}, repeats, warmup=warmup)["call"]
 
 
-def time_interleaved(calls: dict[str, Callable[[], Any]], rounds: int = 5, *, warmup: int = 1) -> dict[str, dict]:
+def time_interleaved(calls: dict[str, Callable[[], Any]], rounds: int = 5, *, warmup: int = 1,
+                     budget_s: float = 0.0, max_rounds: int = 40) -> dict[str, dict]:
     """``time_call`` for each of ``calls``, timed in alternation: round r times every call once.
 
     Ratios between calls timed one block after another move with the machine's load (a
     slow minute lands on one of them); in alternation each call's minimum comes from the
-    same spells. Returns ``{name: time_call's dict}``.
+    same spells. ``budget_s``: more rounds (up to ``max_rounds``) where a round is short,
+    so that the rounds take about that long in all: a handful of rounds of a few
+    milliseconds each gives minima that still move with the load. Returns
+    ``{name: time_call's dict}``.
     """
+    t0 = time.perf_counter()
     for fn in calls.values():
         for _ in range(warmup):
             block(fn())
+    one_round = (time.perf_counter() - t0) / max(1, warmup)
+    if budget_s > 0 and warmup > 0:
+        rounds = max(rounds, min(max_rounds, math.ceil(budget_s / max(one_round, 1e-9))))
     times: dict[str, list] = {k: [] for k in calls}
     cpu: dict[str, list] = {k: [] for k in calls}
     for _ in range(max(1, rounds)):

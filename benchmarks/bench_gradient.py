@@ -71,10 +71,10 @@ def _adjoint_value_and_grad(t_final: float):
     return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)
 
 
-STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=3,
+STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=3, budget_s=10.0,
                 kinds=["forward", "reverse, adjoint", "reverse, adjoint + switch times", "reverse",
                        "reverse, checkpoint", "forward mode"])
-STREAMED_SMOKE = dict(batches=[2], t_final=0.02, horizons=[0.02], horizon_batch=2, repeats=1,
+STREAMED_SMOKE = dict(batches=[2], t_final=0.02, horizons=[0.02], horizon_batch=2, repeats=1, budget_s=0.0,
                       kinds=["forward", "reverse, adjoint", "reverse", "forward mode"])
 
 
@@ -124,12 +124,16 @@ def streamed(args) -> dict:
             compiled[kind], lower_s, xla_s = C.lower_and_compile(f, *a)
             compile_s[kind] = lower_s + xla_s  # lowering and compiling, as the table says
             args_of[kind] = a
-        timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats)
-        fwd, fwd_cpu = timed["forward"]["min_s"], timed["forward"]["cpu_s"]
+        # Short rows take more rounds (about budget_s of timing each): their minima are
+        # milliseconds, which one busy moment of the machine moves.
+        timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats,
+                                   budget_s=cfg["budget_s"])
+        fwd, fwd_cpu, fwd_med = (timed["forward"][k] for k in ("min_s", "cpu_s", "median_s"))
         for kind in cfg["kinds"]:
             r = timed[kind]
             rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
                          "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd,
+                         "median_over_forward": r["median_s"] / fwd_med, "rounds": r["repeats"],
                          "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd_cpu,
                          "compile_s": compile_s[kind], **_memory(compiled[kind])})
             C.say(rows[-1])
@@ -140,11 +144,13 @@ def streamed(args) -> dict:
           "default); + switch times: the same with the mesh switches' saltation term (`switch_times=True`); "
           "reverse / reverse, checkpoint / forward mode: JAX's own derivatives. Every kind of a batch and horizon is "
           "compiled first, then all are timed in alternation, round after round. run_s: the fastest round (wall); "
-          "median_s: the median; cpu_s: the fastest round's process CPU time; "
-          "over_forward: run time over the forward run's at the same batch and horizon; compile_s: "
+          "median_s: the median; rounds: how many (more where a round is short, about 10 s of timing in all); "
+          "cpu_s: the fastest round's process CPU time; "
+          "over_forward: run time over the forward run's at the same batch and horizon (median_over_forward: the "
+          "same of the medians); compile_s: "
           "lowering and compiling the jitted function (wall).\n\n"
-          + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "cpu_s", "cpu_over_forward",
-                              "compile_s", "temp_mib"]))
+          + C.md_table(rows, ["batch", "t_final", "kind", "run_s", "over_forward", "median_over_forward", "rounds",
+                              "cpu_s", "cpu_over_forward", "compile_s", "temp_mib"]))
     payload = {"config": cfg, "smoke": args.smoke, "rows": rows}
     path = C.write_results("bench_gradient_streamed", payload, args.out, md)
     md_path = path.with_suffix(".md")  # the header names the script that wrote it

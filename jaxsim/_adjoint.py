@@ -8,7 +8,9 @@ being derived by JAX:
   summing (theta1 - r)^2 over the saved samples and storing the state at the start of
   every segment of about sqrt(n_steps) steps, shorter for large batches so that a
   segment's replayed states stay in the cache (``_segments``): memory O(sqrt(T) batch),
-  or up to ``CHECKPOINT_BYTES`` per block of lanes where that is more;
+  or up to ``CHECKPOINT_BYTES`` per block of lanes where that is more. Where every
+  state of the run fits in ``RECORD_BYTES`` (short runs, small batches) it records them
+  all instead, as one segment, and the backward pass has nothing to replay;
 * the backward pass walks the segments from the last: it recomputes a segment's states
   from its checkpoint, then steps the adjoint lambda back through it with the transposed
   RK4 step (``_step_vjp``), whose vector-field transpose (``_field_vjp``) is written as
@@ -19,9 +21,10 @@ Why: JAX's own reverse pass of the loop stores and reloads dozens of residual ar
 step, and XLA's CPU backend runs it as ~94 kernels per step against the forward step's
 16 (benchmarks/results/bench_gradient.md); the hand-written step is one recomputation of
 the four stages and four elementwise transposes, 28-37 kernels. Measured on a 2-core AMD
-EPYC (benchmarks/bench_gradient.py --streamed): the tuning loss's value-and-gradient costs
-3.7 forward runs at batch 16 and 256 and 5.3 at 4096, against 15-25 by JAX's reverse mode,
-and compiles in 2.0-3.5 s against 5-7 s.
+EPYC (benchmarks/bench_gradient.py --streamed; docs/tuning.md has the runs): the tuning
+loss's value-and-gradient costs 3.0-4 forward runs at batch 16 and 256 and 3.5-4.8 at
+4096 over 2 s, against 11-32 by JAX's reverse mode, and compiles in 2.0-2.8 s in a quiet
+period of the machine (4-5.5 s in a slow one) against 5-11 s.
 
 Exactness: the transposes are those of the forward operations (the hard mode switch, the
 clip at +-V_max and the clamp's switch are constant where they are differentiable, and
@@ -391,8 +394,8 @@ def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> jax.Ar
     dt. A crossing whose interpolated r3dot disagrees in sign with the step's change of g
     (a graze) is left out. The clamp anti-windup's switches are not among the surfaces.
 
-    Computed by the segment's replay, which has z_k and z_{k+1} at hand, and stored with
-    its states: the transposed step then only takes c . lambda (computed inside the
+    Computed by the segment's replay (or the recording forward pass), which has z_k and
+    z_{k+1} at hand, and stored with its states: the transposed step then only takes c . lambda (computed inside the
     transposed step, the crossings' arithmetic kept XLA from vectorising the kernel that
     sums lambda_k: the backward pass 1.5-1.6x slower).
 
@@ -483,15 +486,25 @@ def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs, salt=None):
 # pass writes and then reads in reverse, are kept within REPLAY_BYTES so that they stay in
 # the cache; the checkpoints this takes are kept within CHECKPOINT_BYTES (beyond it the
 # segments lengthen again, up to the sqrt(n) layout).
+# A block whose whole run of states fits in RECORD_BYTES is recorded by the forward pass
+# instead (one segment): half of the 32 MiB L3 of the 2-core AMD EPYC, one half per device.
+# Measured there (value-and-gradient of the tuning loss, both layouts in one process, in
+# alternation, the same gradients): 16 lanes over 2 s (2 MB recorded) 3.40 forward runs
+# against 4.13 replaying, 16 over 8 s (8 MB) 3.25 against 4.00, 256 over 2 s (16 MB, 128
+# lanes per device) 3.78 against 4.13; beyond the cache recording is slower: 1024 lanes
+# over 2 s (64 MB per device) 3.79 against 3.46, 256 over 20 s (164 MB) 3.34 against 2.98.
 REPLAY_BYTES = 3 << 19  # 1.5 MiB
 CHECKPOINT_BYTES = 64 << 20
+RECORD_BYTES = 16 << 20
 
 
 def _segments(n_steps: int, state_bytes: int = 0) -> tuple[int, int]:
     """(steps per segment, segments): the checkpoint layout.
 
     ``state_bytes``: the size of one closed-loop state of the block's lanes (8 x lanes x
-    itemsize); 0 gives the plain sqrt(n) layout. The length is about sqrt(n_steps) where a
+    itemsize); 0 gives the plain sqrt(n) layout. One segment of every step when the run's
+    states fit in ``RECORD_BYTES``: the forward pass records them (``_records_steps``).
+    Otherwise the length is about sqrt(n_steps) where a
     segment's replayed states fit in ``REPLAY_BYTES`` (small batches: the fewest loop
     iterations for O(sqrt(T)) memory), and shorter where they would not, down to what
     ``CHECKPOINT_BYTES`` of checkpoints allow. Measured, value-and-gradient of the tuning
@@ -507,6 +520,8 @@ def _segments(n_steps: int, state_bytes: int = 0) -> tuple[int, int]:
     target (20 000 steps: 160 segments of 125), so that no step is masked; otherwise the
     target itself, the last segment partly masked.
     """
+    if state_bytes > 0 and n_steps * state_bytes <= RECORD_BYTES:
+        return n_steps, 1  # one segment: the forward pass records every state (no replay)
     root = math.isqrt(n_steps)
     target, fallback = root, root + (root * root < n_steps)  # the sqrt layout; ceil(sqrt(n)) without a divisor
     if state_bytes > 0:
@@ -526,8 +541,15 @@ def _sample_weight(ctx, k):
     return (k % ctx.save_every == 0)
 
 
-def _forward(ctx, G, P, z0, aux: _Inputs):
-    """(sse, bad, checkpoints (segments, 8, lanes), checkpoint flags, final state)."""
+def _forward(ctx, G, P, z0, aux: _Inputs, record: bool = False, surfaces=None):
+    """(sse, bad, saved, final state).
+
+    ``saved``: the checkpoints, (states (segments, 8, lanes), flags (segments, lanes));
+    with ``record`` (the one-segment layout of ``_segments``), every step's record as the
+    backward pass's replay gives it instead, (z_k, bad_k, bad_k+1, saltation or None),
+    each (1, n_steps, ...): the replay is then skipped. ``surfaces``: ``_surfaces``, for
+    the saltation terms of a recording pass with ``ctx.switch_times``.
+    """
     sched = _schedule(ctx, aux)
 
     def body(carry, s_next):
@@ -536,20 +558,30 @@ def _forward(ctx, G, P, z0, aux: _Inputs):
         w = _sample_weight(ctx, s.k)
         sse_new = sse + (e * e if w is None else jnp.where(w, e * e, jnp.zeros_like(e)))
         z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
+        out = None
+        if record:
+            salt = None if surfaces is None else _saltation(ctx, z, z_new, s, P, G, aux, surfaces)
+            out = (z, bad, bad_new, salt)
         if not sched.exact:
             live = s.k < ctx.n_steps
             z_new, bad_new, sse_new = (jnp.where(live, a, b) for a, b in ((z_new, z), (bad_new, bad), (sse_new, sse)))
-        return (z_new, bad_new, sse_new, s_next), None
+        return (z_new, bad_new, sse_new, s_next), out
 
     def segment(carry, following):
-        out, _ = jax.lax.scan(body, carry, following)
-        return out, (carry[0], carry[1])
+        out, steps = jax.lax.scan(body, carry, following)
+        return out, (steps if record else (carry[0], carry[1]))
 
     first = jax.tree_util.tree_map(lambda a: a[0], sched.first)
     carry0 = (z0, jnp.zeros(z0.shape[1:], bool), jnp.zeros_like(z0[0]), first)
-    (z, bad, sse, _), (zs, bads) = jax.lax.scan(segment, carry0, sched.following)
+    (z, bad, sse, _), saved = jax.lax.scan(segment, carry0, sched.following)
     e = z[0] - sched.r_final  # the last sample, t_final
-    return sse + e * e, bad, zs, bads, z
+    return sse + e * e, bad, saved, z
+
+
+def _records_steps(ctx) -> bool:
+    """Whether the forward pass records every step for the backward pass (no replay): the
+    one-segment layout of ``_segments``."""
+    return _segments(ctx.n_steps, ctx.state_bytes)[1] == 1
 
 
 def _sum_to(acc, like):
@@ -574,7 +606,7 @@ def tracking_sse(ctx: Context, G, P, z0, aux: _Inputs):
     Returns:
         ``(sse, diverged)``, each (lanes,).
     """
-    sse, bad, _, _, _ = _forward(ctx, G, P, z0, aux)
+    sse, bad, _, _ = _forward(ctx, G, P, z0, aux)
     return sse, bad
 
 
@@ -592,8 +624,10 @@ def _tracking_sse_fwd(ctx, G, P, z0, aux):
     wanted = {name: () for name in _GAIN_GRADS if getattr(G, name).perturbed}
     unwrap = lambda tree: jax.tree_util.tree_map(lambda x: x.value, tree)
     G, P, z0, aux = unwrap(G), unwrap(P), unwrap(z0), unwrap(aux)
-    sse, bad, zs, bads, z = _forward(ctx, G, P, z0, aux)
-    res = dict(G=G, P=P, aux=aux, zs=zs, bads=bads, z=z, wanted=wanted)  # wanted: static, in the structure
+    record = _records_steps(ctx)
+    surfaces = _surfaces(ctx, P, G) if record and ctx.switch_times else None
+    sse, bad, saved, z = _forward(ctx, G, P, z0, aux, record=record, surfaces=surfaces)
+    res = dict(G=G, P=P, aux=aux, saved=saved, z=z, wanted=wanted)  # wanted: static, in the structure
     if general:  # carried in the residuals' structure, which is static
         res["general"] = ()
     return (sse, bad), res
@@ -601,7 +635,7 @@ def _tracking_sse_fwd(ctx, G, P, z0, aux):
 
 def _tracking_sse_bwd(ctx, res, cotangents):
     general = "general" in res
-    G, P, aux, zs, bads, z_final = (res[k] for k in ("G", "P", "aux", "zs", "bads", "z"))
+    G, P, aux, saved, z_final = (res[k] for k in ("G", "P", "aux", "saved", "z"))
     wanted = tuple(res["wanted"])
     g_sse = cotangents[0]
     if isinstance(g_sse, SymbolicZero):
@@ -643,6 +677,16 @@ def _tracking_sse_bwd(ctx, res, cotangents):
             step_acc = jax.tree_util.tree_map(lambda a: jnp.where(live, a, jnp.zeros_like(a)), step_acc)
         return (lam_prev, jax.tree_util.tree_map(jnp.add, acc, step_acc), s_prev, state_prev), None
 
+    def transposed(carry, states, last, preceding):
+        # Like the step records, the state of the step being transposed travels in the
+        # carry and the scanned input is the step before's: the step's kernels read loop
+        # buffers, not slices of the stored table.
+        last_state = jax.tree_util.tree_map(lambda a: a[-1], states)
+        preceding_states = jax.tree_util.tree_map(lambda a: jnp.concatenate([a[:1], a[:-1]]), states)
+        (lam, acc, _, _), _ = jax.lax.scan(back, carry + (last, last_state), (preceding, preceding_states),
+                                           reverse=True)
+        return lam, acc
+
     def segment(carry, inp):
         z0, bad0, first, last, following, preceding = inp
 
@@ -653,17 +697,15 @@ def _tracking_sse_bwd(ctx, res, cotangents):
             return (z_new, bad_new, s_next), (z, bad, bad_new, salt)
 
         _, states = jax.lax.scan(replay, (z0, bad0, first), following)
-        # Like the step records, the state of the step being transposed travels in the
-        # carry and the scanned input is the step before's: the step's kernels read loop
-        # buffers, not slices of the stored table.
-        last_state = jax.tree_util.tree_map(lambda a: a[-1], states)
-        preceding_states = jax.tree_util.tree_map(lambda a: jnp.concatenate([a[:1], a[:-1]]), states)
-        (lam, acc, _, _), _ = jax.lax.scan(back, carry + (last, last_state), (preceding, preceding_states),
-                                           reverse=True)
-        return (lam, acc), None
+        return transposed(carry, states, last, preceding), None
 
-    (lam, acc), _ = jax.lax.scan(segment, (lam, acc0), (zs, bads, sched.first, sched.last, sched.following,
-                                                         sched.preceding), reverse=True)
+    if _records_steps(ctx):  # the forward pass recorded every step: one segment, no replay
+        only = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
+        lam, acc = transposed((lam, acc0), only(saved), only(sched.last), only(sched.preceding))
+    else:
+        zs, bads = saved
+        (lam, acc), _ = jax.lax.scan(segment, (lam, acc0), (zs, bads, sched.first, sched.last, sched.following,
+                                                             sched.preceding), reverse=True)
     if general:
         dG, dP = acc
         return dG, dP, lam, _zeros(aux)

@@ -76,6 +76,8 @@ def test_cache_sized_segments_for_large_blocks(monkeypatch):
     used = []
     plain = _adjoint._segments
     monkeypatch.setattr(_adjoint, "REPLAY_BYTES", 1)
+    monkeypatch.setattr(_adjoint, "RECORD_BYTES", 0)  # checkpoints and replays, not one recorded segment
+    jax.clear_caches()  # the layout is not among the jitted loop's static arguments
     monkeypatch.setattr(_adjoint, "_segments", lambda n, b=0: used.append(plain(n, b)) or used[-1])
     p = dataclasses.replace(Params.default(), B=jnp.array([1e-4, 3e-4, 2e-4]), V_max_d=jnp.array([24.0, 3.0, 24.0]))
     names = ("kp", "ki", "kd", "N")
@@ -83,6 +85,47 @@ def test_cache_sized_segments_for_large_blocks(monkeypatch):
                 t_final=0.211)
     assert (4, 53) in used
     _check(out, names)
+
+
+def test_recorded_and_replayed_layouts_give_the_same_gradients(monkeypatch):
+    """A block whose states fit in ``RECORD_BYTES`` is recorded by the forward pass (one
+    segment, no replay); the checkpointed layout replays the same steps: the same
+    operations, so the same gradients to rounding (XLA fuses the two programs apart), with
+    the switch-time term, for the general path (a plant parameter differentiated) and for
+    a masked last segment."""
+    from jaxsim import _adjoint
+
+    assert _adjoint._segments(2000, 8 * 128 * 8) == (2000, 1)  # 256 lanes on 2 devices over 2 s: recorded
+    assert _adjoint._segments(8000, 8 * 16 * 8) == (8000, 1)
+    assert _adjoint._segments(2000, 8 * 512 * 8) == (40, 50)  # 1024 lanes: 31 MiB, replayed
+    assert _adjoint._segments(20000, 8 * 128 * 8)[1] > 1
+    p = dataclasses.replace(Params.default(), B=jnp.array([1e-4, 3e-4, 2e-4]), V_max_d=jnp.array([24.0, 3.0, 24.0]))
+    g = Gains.default()
+
+    def grads(switch_times, general):
+        def f(kp, B):
+            m = evaluate(dataclasses.replace(p, B=B), dataclasses.replace(g, kp=kp), metrics=["rmse"],
+                         gradient="adjoint", switch_times=switch_times, t_final=0.211,
+                         anti_windup="back_calculation", x0=jnp.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.0]))
+            return jnp.sum(m["rmse"])
+
+        return jax.jit(jax.grad(f, argnums=(0, 1) if general else 0))(g.kp, p.B)
+
+    layouts = []
+    records = _adjoint._records_steps
+    monkeypatch.setattr(_adjoint, "_records_steps", lambda ctx: layouts.append(records(ctx)) or layouts[-1])
+    got = {}
+    for budget in (_adjoint.RECORD_BYTES, 0):
+        monkeypatch.setattr(_adjoint, "RECORD_BYTES", budget)
+        monkeypatch.setattr(_adjoint, "REPLAY_BYTES", 1)  # with replays: 53 segments of 4 steps, the last masked
+        jax.clear_caches()
+        got[budget] = [grads(True, False), grads(False, True)]
+    assert True in layouts and False in layouts
+    for a, b in zip(*got.values()):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            assert np.any(np.asarray(x) != 0)
+            np.testing.assert_allclose(x, y, rtol=1e-13, atol=1e-13 * np.max(np.abs(y)))
+    jax.clear_caches()
 
 
 def test_back_calculation_drive_only_friction_disturbance_and_save_every():
