@@ -171,6 +171,14 @@ def _schedule(ctx, aux: _Inputs) -> _Schedule:
                      exact=total == ctx.n_steps)
 
 
+# The field and its transpose are jitted (ctx static) so that each is traced and lowered
+# once per program rather than once per call (a step calls the field four times in each
+# loop and the transpose four times): XLA inlines the calls, so the program computes the
+# same bits. Measured (2-core AMD EPYC, value-and-gradient of the tuning loss, 2 s):
+# lowering 0.34-0.38 s instead of 0.86-0.95 s at batch 4096, 0.42-0.52 s instead of
+# 0.53-0.69 s at 16; the run as fast or faster (alternating: 73 against 81 ms at 256 lanes,
+# 0.76 against 0.85 s at 256 over 20 s).
+@functools.partial(jax.jit, static_argnums=0)
 def _field(ctx, z, t, r, d_step, P, G, aux: _Inputs):
     """The closed loop's dz/dt at (t, z) with reference r: ``_simulate.closed_loop_field``, the loop's own."""
     def disturbance():
@@ -217,6 +225,7 @@ def _step(ctx, z, bad, s: _Step, P, G, aux: _Inputs):
     return jnp.where(bad_new, z, z_new), bad_new
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs, r3_extra=None):
     """Transpose of the field's Jacobian at z applied to the cotangent v (8, lanes).
 
