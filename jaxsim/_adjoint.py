@@ -23,8 +23,9 @@ step, and XLA's CPU backend runs it as ~94 kernels per step against the forward 
 the four stages and four elementwise transposes, 28-37 kernels. Measured on a 2-core AMD
 EPYC (benchmarks/bench_gradient.py --streamed; docs/tuning.md has the runs): the tuning
 loss's value-and-gradient costs 3.0-4 forward runs at batch 16 and 256 and 3.5-4.8 at
-4096 over 2 s, against 11-32 by JAX's reverse mode, and compiles in 2.0-2.8 s in a quiet
-period of the machine (4-5.5 s in a slow one) against 5-11 s.
+4096 over 2 s, against 10-36 by JAX's reverse mode, and compiles (lowering included) in
+2.8-4.3 s in a slow period of the machine (2.0-2.8 s in a quiet one, before the field was
+traced once per program) against 7-11 s.
 
 Exactness: the transposes are those of the forward operations (the hard mode switch, the
 clip at +-V_max and the clamp's switch are constant where they are differentiable, and
@@ -404,9 +405,9 @@ def _saltation(ctx, z, z_next, s: _Step, P, G, aux: _Inputs, surfaces) -> jax.Ar
     (a graze) is left out. The clamp anti-windup's switches are not among the surfaces.
 
     Computed by the segment's replay (or the recording forward pass), which has z_k and
-    z_{k+1} at hand, and stored with its states: the transposed step then only takes c . lambda (computed inside the
-    transposed step, the crossings' arithmetic kept XLA from vectorising the kernel that
-    sums lambda_k: the backward pass 1.5-1.6x slower).
+    z_{k+1} at hand, and stored with its states: the transposed step then only takes
+    c . lambda (computed inside the transposed step, the crossings' arithmetic kept XLA
+    from vectorising the kernel that sums lambda_k: the backward pass 1.5-1.6x slower).
 
     Returns:
         ``c`` (5, lanes), a row per component of ``_JUMPING`` (one stored array: one store
@@ -497,6 +498,8 @@ def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs, salt=None):
 # segments lengthen again, up to the sqrt(n) layout).
 # A block whose whole run of states fits in RECORD_BYTES is recorded by the forward pass
 # instead (one segment): half of the 32 MiB L3 of the 2-core AMD EPYC, one half per device.
+# (The record also holds two flags per lane and step, and with the switch-time term five
+# saltation rows: up to 1.7x the states.)
 # Measured there (value-and-gradient of the tuning loss, both layouts in one process, in
 # alternation, the same gradients): 16 lanes over 2 s (2 MB recorded) 3.40 forward runs
 # against 4.13 replaying, 16 over 8 s (8 MB) 3.25 against 4.00, 256 over 2 s (16 MB, 128
