@@ -707,7 +707,12 @@ def _loop(p_in, g_in, z0, d_in, s_in, *, reference, dt, threshold, temperature, 
         d_step = _signal_at(d_in, t_k + 0.5 * dt) if d_piecewise else None
         noise = noise_at(k)
         if sample_every is None:
-            z_new = step(lambda t, y: closed_loop(t, y, r_step, d_step, noise)[0], t_k, z, dt)
+            # Jitted so that the integrator's stages trace and lower the field once, not
+            # once per stage; XLA inlines the calls (the same bits). Measured (2-core AMD
+            # EPYC, 1024 x 20 s, alternating): tracing and lowering the final-state program
+            # 0.28-0.38 s instead of 0.45-0.60 s, evaluate's 0.47-0.79 s instead of 0.72-0.87 s.
+            field_at = jax.jit(lambda t, y: closed_loop(t, y, r_step, d_step, noise)[0])
+            z_new = step(field_at, t_k, z, dt)
         else:
             is_sample = k % sample_every == 0
             _, u_new, dq, dxf, _ = control(z, r_step, noise)
