@@ -570,10 +570,7 @@ def _forward(ctx, G, P, z0, aux: _Inputs, record: bool = False, surfaces=None):
         w = _sample_weight(ctx, s.k)
         sse_new = sse + (e * e if w is None else jnp.where(w, e * e, jnp.zeros_like(e)))
         z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
-        out = None
-        if record:
-            salt = None if surfaces is None else _saltation(ctx, z, z_new, s, P, G, aux, surfaces)
-            out = (z, bad, bad_new, salt)
+        out = _step_record(ctx, z, bad, z_new, bad_new, s, P, G, aux, surfaces) if record else None
         if not sched.exact:
             live = s.k < ctx.n_steps
             z_new, bad_new, sse_new = (jnp.where(live, a, b) for a, b in ((z_new, z), (bad_new, bad), (sse_new, sse)))
@@ -588,6 +585,13 @@ def _forward(ctx, G, P, z0, aux: _Inputs, record: bool = False, surfaces=None):
     (z, bad, sse, _), saved = jax.lax.scan(segment, carry0, sched.following)
     e = z[0] - sched.r_final  # the last sample, t_final
     return sse + e * e, bad, saved, z
+
+
+def _step_record(ctx, z, bad, z_new, bad_new, s: _Step, P, G, aux: _Inputs, surfaces):
+    """What the backward pass reads of step s: (z_k, bad_k, bad_k+1, the saltation rows or
+    None), from the replay of a segment or the recording forward pass alike."""
+    salt = None if surfaces is None else _saltation(ctx, z, z_new, s, P, G, aux, surfaces)
+    return z, bad, bad_new, salt
 
 
 def _records_steps(ctx) -> bool:
@@ -663,7 +667,9 @@ def _tracking_sse_bwd(ctx, res, cotangents):
         acc0 = {name: jnp.zeros(((3,) if name in ("kp", "ki", "kd") else ()) + lanes, z_final.dtype)
                 for name in wanted}
 
-    surfaces = _surfaces(ctx, P, G) if ctx.switch_times else None
+    record = _records_steps(ctx)
+    # The saltation rows come with the record, or from the replay, which needs the surfaces.
+    surfaces = _surfaces(ctx, P, G) if ctx.switch_times and not record else None
 
     def back(carry, inp):
         lam, acc, s, (z, bad_before, bad_after, salt) = carry
@@ -705,13 +711,12 @@ def _tracking_sse_bwd(ctx, res, cotangents):
         def replay(state, s_next):
             z, bad, s = state
             z_new, bad_new = _step(ctx, z, bad, s, P, G, aux)
-            salt = None if surfaces is None else _saltation(ctx, z, z_new, s, P, G, aux, surfaces)
-            return (z_new, bad_new, s_next), (z, bad, bad_new, salt)
+            return (z_new, bad_new, s_next), _step_record(ctx, z, bad, z_new, bad_new, s, P, G, aux, surfaces)
 
         _, states = jax.lax.scan(replay, (z0, bad0, first), following)
         return transposed(carry, states, last, preceding), None
 
-    if _records_steps(ctx):  # the forward pass recorded every step: one segment, no replay
+    if record:  # the forward pass recorded every step: one segment, no replay
         only = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
         lam, acc = transposed((lam, acc0), only(saved), only(sched.last), only(sched.preceding))
     else:
