@@ -45,7 +45,7 @@ from ._simulate import Sample, prepare, run
 from ._summary import _with_flags, metric_names, reference_segments
 
 
-def _crossing(t0, t1, v0, v1, level):
+def _crossing(xp, t0, t1, v0, v1, level):
     """Time where the line from (t0, v0) to (t1, v1) hits ``level``, clipped to [t0, t1].
 
     ``jaxsim._metrics._crossing_time`` with the two samples given: the same operations in
@@ -53,8 +53,8 @@ def _crossing(t0, t1, v0, v1, level):
     """
     dv = v1 - v0
     flat = dv == 0
-    frac = jnp.where(flat, 1.0, (level - v0) / jnp.where(flat, 1.0, dv))
-    return t0 + jnp.clip(frac, 0.0, 1.0) * (t1 - t0)
+    frac = xp.where(flat, 1.0, (level - v0) / xp.where(flat, 1.0, dv))
+    return t0 + xp.clip(frac, 0.0, 1.0) * (t1 - t0)
 
 
 def segment_tables(n_samples: int, h: float, starts: Sequence[float], dtype) -> dict[str, np.ndarray]:
@@ -138,13 +138,19 @@ class MetricsObserver:
     trapezoid integrals' last one (4e-16).
 
     After the loop, ``finish`` hands over the accumulators the requested metrics need and
-    the stepinfo table; ``finalize`` turns them into the metrics (a few elementwise
-    formulas and the failure flags), on the host when the run is concrete (``evaluate``).
+    the segments' stepinfo states; ``finalize`` turns them into the metrics (a few
+    elementwise formulas, the nine stepinfo fields of every segment and the failure
+    flags), on the host when the run is concrete (``evaluate``).
 
     The running segment's stepinfo state is carried through the loop and, after each
-    block, written into that segment's row of a table the loop never reads, so a closing
-    segment needs no branch: after the loop each row holds its segment's state as it
-    closed, and the nine fields of every segment are computed once, at the end. When
+    block, written into that segment's column of a table the loop never reads (each leaf
+    (*lanes, n_segments), lanes first as ``finish`` hands it over), so a closing segment
+    needs no branch: after the loop each column holds its segment's state as it closed.
+    Computed in the compiled program, the fields were ~14 small kernels after the loop;
+    handed over as the states and finished on the host, the program (AMD EPYC, 2 cores,
+    float64, 1024 x 20 s, every metric, cold processes alternating, three pairs)
+    compiled in 2.44-2.69 s instead of 2.84-3.27 s (3.7-4.1 s of CPU instead of
+    4.2-4.4 s), and ran as fast (in one process, alternating). When
     every segment starts on a multiple of the block length (the paper's reference and
     every staircase on the step grid), ``block_length`` picks such blocks: each lies in
     one segment and is folded without masks or branches. Otherwise a branch per block
@@ -223,9 +229,9 @@ class MetricsObserver:
         seg = dict(yinit=zero, risen=false, lo_j=izero, lo_y0=zero, lo_y1=zero, hi_j=izero, hi_y0=zero, hi_y1=zero,
                    smin=zero, smax=zero, ymin=zero, ymax=zero, pk=zero, pk_j=izero, s_viol=false, s_j=izero,
                    s_y0=zero, s_y1=zero, m_err=zero, r_viol=false, r_j=izero, r_y0=zero, r_y1=zero)
-        # One row of stepinfo state per segment (see ``_fold``): after the loop each row
-        # holds its segment's state as it closed.
-        segs = jax.tree_util.tree_map(lambda a: jnp.zeros((n_seg,) + a.shape, a.dtype), seg)
+        # One column of stepinfo state per segment (see ``_fold``): after the loop each
+        # column holds its segment's state as it closed.
+        segs = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape + (n_seg,), a.dtype), seg)
         return dict(glob=glob, seg=seg, segs=segs, yfinal=yfinal, h=time_at(1) - time_at(0))
 
     def block(self, state, samples: Sample, after):
@@ -233,7 +239,8 @@ class MetricsObserver:
 
     def finish(self, state, stacked, last, n_samples):
         """What the requested metrics need of the state, lanes first: the accumulators
-        (``finalize`` turns them into the metrics) and the stepinfo table (lanes, entries).
+        and, for stepinfo metrics, the segments' states (``finalize`` turns them into the
+        metrics).
 
         Every sample is folded (``pads``): the last sample's values are the accumulators'
         prev_* (``last`` is not computed).
@@ -247,12 +254,7 @@ class MetricsObserver:
             raw["last_mode"] = g["prev_mode"]
         raw["bad"] = g["bad"]
         if entries:
-            table = self._segment_fields(state)  # (9, n_segments, *size)
-            flat = table.reshape((-1,) + table.shape[2:])
-            rows = [i * len(self.starts) + k for i, k in entries]
-            if rows != list(range(flat.shape[0])):
-                flat = flat[np.asarray(rows)]
-            raw["table"] = jnp.moveaxis(flat, 0, -1)
+            raw.update(self._segment_states(state))
         return raw
 
     def finalize(self, raw, h, dtype, xp=jnp) -> dict:
@@ -284,8 +286,10 @@ class MetricsObserver:
         }
         wanted, _, entries = self._needs()
         out = {k: f() for k, f in formulas.items() if k in wanted}
-        for m, (i, k) in enumerate(entries):
-            out[f"seg{k}_{STEP_FIELDS[i]}"] = g["table"][..., m]
+        if entries:
+            table = self._segment_fields(g, h, dtype, xp)  # (9, n_segments, *batch)
+            for i, k in entries:
+                out[f"seg{k}_{STEP_FIELDS[i]}"] = table[i, k]
         out = _with_flags(out, g["bad"], self.starts, xp=xp)
         return {k: out[k] for k in (metric_names(len(self.starts)) if self.keys is None else self.keys)}
 
@@ -350,10 +354,11 @@ class MetricsObserver:
         prevs = [y_prev] + ys[:-1]
         segs = state["segs"]
         # The running segment's state is carried as it is (``seg``); after each block it is
-        # also written into its segment's row, which the loop never reads: the last write
-        # to a row is its segment's state as it closed, and the writes need no branch.
+        # also written into its segment's column, which the loop never reads: the last
+        # write to a column is its segment's state as it closed, and the writes need no
+        # branch.
         put = lambda segs, k, c: jax.tree_util.tree_map(
-            lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, k, 0), segs, c)
+            lambda buf, v: jax.lax.dynamic_update_index_in_dim(buf, v, k, buf.ndim - 1), segs, c)
         c = state["seg"]
 
         def unmasked(c, segs, k, opens):
@@ -377,7 +382,7 @@ class MetricsObserver:
             return dict(state, seg=new, segs=new_segs)
         # Blocks may straddle a boundary: those inside one segment that neither open nor
         # close it (nearly all) take the unmasked fold; the others fold sample by sample,
-        # each masked by its segment and written into its row, in a loop (one copy of the
+        # each masked by its segment and written into its column, in a loop (one copy of the
         # update, not n_b: their run time is negligible, their compile time is not).
         seg_of = segment_of(j)  # (B,)
         k_of = jnp.maximum(seg_of, 0)
@@ -400,20 +405,30 @@ class MetricsObserver:
         c, segs = jax.lax.cond(plain, lambda args: unmasked(*args, k_of[0], jnp.asarray(False)), masked, (c, segs))
         return dict(state, seg=c, segs=segs)
 
-    def _segment_fields(self, state):
-        """The stepinfo table (9, n_segments, *size) from the segments' final states.
+    def _segment_states(self, state):
+        """The segments' stepinfo states as they closed, (*lanes, n_segments) each (the
+        loop keeps them lanes first), with each segment's level ``yfinal``."""
+        segs = state["segs"]
+        out = {f"seg_{n}": a for n, a in segs.items()}
+        out["seg_yfinal"] = jnp.broadcast_to(state["yfinal"], segs["yinit"].shape)
+        return out
+
+    def _segment_fields(self, g, h, dtype, xp):
+        """The stepinfo table (9, n_segments, *batch) from ``_segment_states``' arrays
+        (``finalize``'s ``raw``, batch in front).
 
         Elementwise over the segments, so it is traced and compiled once whatever their
         number.
         """
-        c = state["segs"]
+        n_seg = len(self.starts)
+        c = {k[4:]: xp.moveaxis(v, -1, 0) for k, v in g.items() if k.startswith("seg_")}  # (n_segments, *batch)
         size = c["yinit"].shape[1:]
-        col = lambda a: jnp.asarray(a).reshape((-1,) + (1,) * len(size))
+        col = lambda a: xp.asarray(a).reshape((-1,) + (1,) * len(size))
         firsts = np.asarray(self.first_index)
         present = firsts >= 0
-        k = np.arange(len(self.starts))
-        table = self._fields(c, col(k), col(state["yfinal"]), state["h"], col(np.where(present, firsts, 0)))
-        return jnp.where(col(present)[None], table, jnp.asarray(jnp.nan, table.dtype))
+        k = np.arange(n_seg)
+        table = self._fields(c, col(k), c["yfinal"], h, col(np.where(present, firsts, 0)), dtype, xp)
+        return xp.where(col(present)[None], table, xp.asarray(np.nan, dtype))
 
     def _global(self, g, j, z, mode, u, r, bad):
         """One sample of the run-wide accumulators (minimal state: each is a kernel)."""
@@ -493,46 +508,48 @@ class MetricsObserver:
             r_y1=keep(r_prev, y, c["r_y1"]),
         )
 
-    def _fields(self, c, k, yfinal, h, first):
+    def _fields(self, c, k, yfinal, h, first, dtype, xp):
         """The nine stepinfo fields of the segment k that closes, (9, *size)."""
-        nan = jnp.asarray(jnp.nan, c["yinit"].dtype)
-        start = jnp.asarray(self.starts, h.dtype)[k]
-        time = lambda jj: jj * h - start  # sample j's time from the segment start, as sampled
+        nan = xp.asarray(np.nan, dtype)
+        start = xp.asarray(np.asarray(self.starts, dtype))[k]
+        # Sample j's time from the segment start, as sampled (j cast first: numpy would
+        # promote int32 x float32 to float64).
+        time = lambda jj: jj.astype(dtype) * h - start
         lo, hi = self.rise_limits
         st = self.settling_threshold
         yinit = c["yinit"]
         dy = yfinal - yinit
-        ok = (dy != 0) & jnp.isfinite(dy)
-        scale = jnp.where(ok, dy, 1.0)
+        ok = (dy != 0) & xp.isfinite(dy)
+        scale = xp.where(ok, dy, 1.0)
         norm = lambda v: (v - yinit) / scale
         t_first = time(first)
-        t_hi = jnp.where(c["hi_j"] == first, t_first,
-                         _crossing(time(c["hi_j"] - 1), time(c["hi_j"]), norm(c["hi_y0"]), norm(c["hi_y1"]), hi))
-        t_lo = jnp.where(c["lo_j"] < 0, t_first,
-                         _crossing(time(c["lo_j"] - 1), time(c["lo_j"]), norm(c["lo_y0"]), norm(c["lo_y1"]), lo))
+        t_hi = xp.where(c["hi_j"] == first, t_first,
+                         _crossing(xp, time(c["hi_j"] - 1), time(c["hi_j"]), norm(c["hi_y0"]), norm(c["hi_y1"]), hi))
+        t_lo = xp.where(c["lo_j"] < 0, t_first,
+                         _crossing(xp, time(c["lo_j"] - 1), time(c["lo_j"]), norm(c["lo_y0"]), norm(c["lo_y1"]), lo))
 
         def exit_time(jj, y0, y1, tol):
-            return _crossing(time(jj - 1), time(jj), y0, y1, yfinal + jnp.sign(y0 - yfinal) * tol)
+            return _crossing(xp, time(jj - 1), time(jj), y0, y1, yfinal + xp.sign(y0 - yfinal) * tol)
 
-        settle = jnp.where(c["s_viol"], nan, jnp.where(c["s_j"] >= 0, exit_time(c["s_j"], c["s_y0"], c["s_y1"],
-                                                                                   st * jnp.abs(dy)), t_first))
-        transient = jnp.where(c["r_viol"], nan, jnp.where(c["r_j"] >= 0, exit_time(c["r_j"], c["r_y0"], c["r_y1"],
+        settle = xp.where(c["s_viol"], nan, xp.where(c["s_j"] >= 0, exit_time(c["s_j"], c["s_y0"], c["s_y1"],
+                                                                                   st * xp.abs(dy)), t_first))
+        transient = xp.where(c["r_viol"], nan, xp.where(c["r_j"] >= 0, exit_time(c["r_j"], c["r_y0"], c["r_y1"],
                                                                                       st * c["m_err"]), t_first))
         # The normalised extremes are the extremes of y, mapped (monotone in y).
-        y_hi, y_lo = jnp.where(scale > 0, c["ymax"], c["ymin"]), jnp.where(scale > 0, c["ymin"], c["ymax"])
+        y_hi, y_lo = xp.where(scale > 0, c["ymax"], c["ymin"]), xp.where(scale > 0, c["ymin"], c["ymax"])
         fields = dict(
-            rise_time=jnp.where(c["risen"], t_hi - t_lo, nan),
+            rise_time=xp.where(c["risen"], t_hi - t_lo, nan),
             transient_time=transient,
             settling_time=settle,
-            settling_min=jnp.where(c["risen"], c["smin"], nan),
-            settling_max=jnp.where(c["risen"], c["smax"], nan),
-            overshoot=jnp.maximum(0.0, 100.0 * (norm(y_hi) - 1.0)),
-            undershoot=jnp.maximum(0.0, -100.0 * norm(y_lo)),
+            settling_min=xp.where(c["risen"], c["smin"], nan),
+            settling_max=xp.where(c["risen"], c["smax"], nan),
+            overshoot=xp.maximum(0.0, 100.0 * (norm(y_hi) - 1.0)),
+            undershoot=xp.maximum(0.0, -100.0 * norm(y_lo)),
             peak=c["pk"],
             peak_time=time(c["pk_j"]),
         )
         needs_ok = ("rise_time", "settling_time", "settling_min", "settling_max", "overshoot", "undershoot")
-        return jnp.stack([jnp.where(ok, fields[f], nan) if f in needs_ok else fields[f] for f in STEP_FIELDS])
+        return xp.stack([xp.where(ok, fields[f], nan) if f in needs_ok else fields[f] for f in STEP_FIELDS])
 
 
 def evaluate(
