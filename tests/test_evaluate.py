@@ -188,3 +188,27 @@ def test_evaluate_under_jit_and_grad():
             a, b = np.asarray(host[k]), np.asarray(traced[k])
             assert a.dtype == b.dtype and a.shape == b.shape == (4,), k
             np.testing.assert_allclose(a, b, rtol=1e-15, atol=0, err_msg=k)
+
+
+def test_float32_runs_stay_float32():
+    """A float32 run: every float metric is float32 on the host and traced (numpy would
+    promote an int32 sample index times a float32 spacing to float64), within float32
+    rounding of each other and of ``summarize`` on the float32 trajectory."""
+    f32 = jnp.float32
+    params = jaxsim.Params.default(dtype=f32, B=jnp.asarray([2e-4, 1e-3, 3e-3], f32))
+    gains = jaxsim.Gains.default(dtype=f32)
+    ref = jaxsim.paper_reference(t_reverse=1.0, dtype=f32)
+    kw = dict(t_final=2.0, dt=1e-3)
+    host = jaxsim.evaluate(params, gains, ref, **kw)
+    traced = jax.jit(lambda p: jaxsim.evaluate(p, gains, ref, **kw))(params)
+    stored = jaxsim.summarize(jaxsim.simulate(params, gains, ref, **kw), (0.0, 1.0))
+    assert list(host) == list(stored)
+    for k in host:
+        a, b, c = np.asarray(host[k]), np.asarray(traced[k]), np.asarray(stored[k])
+        assert a.dtype == b.dtype == c.dtype, (k, a.dtype, b.dtype, c.dtype)
+        if a.dtype.kind != "f":
+            np.testing.assert_array_equal(a, c, err_msg=k)
+            continue
+        assert a.dtype == np.float32, k
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(a, c, rtol=1e-4, atol=1e-5, err_msg=k)
