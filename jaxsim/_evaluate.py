@@ -260,9 +260,10 @@ class MetricsObserver:
     def finalize(self, raw, h, dtype, xp=jnp) -> dict:
         """The metrics from ``finish``'s accumulators (any batch shape in front).
 
-        A few elementwise formulas per run; ``xp`` is ``numpy`` for concrete arrays:
+        A few elementwise formulas per run, and the stepinfo fields of every segment from
+        its state as it closed (``_fields``); ``xp`` is ``numpy`` for concrete arrays:
         they are then computed on the host, where the compiled program would spend its
-        compile time on one small kernel per metric (see ``Finalizer``).
+        compile time on one small kernel per metric or field (see ``Finalizer``).
 
         Args:
             raw: ``finish``'s dict, its lanes reshaped to the batch.
@@ -530,17 +531,17 @@ class MetricsObserver:
         norm = lambda v: (v - yinit) / scale
         t_first = time(first)
         t_hi = xp.where(c["hi_j"] == first, t_first,
-                         _crossing(xp, time(c["hi_j"] - 1), time(c["hi_j"]), norm(c["hi_y0"]), norm(c["hi_y1"]), hi))
+                        _crossing(xp, time(c["hi_j"] - 1), time(c["hi_j"]), norm(c["hi_y0"]), norm(c["hi_y1"]), hi))
         t_lo = xp.where(c["lo_j"] < 0, t_first,
-                         _crossing(xp, time(c["lo_j"] - 1), time(c["lo_j"]), norm(c["lo_y0"]), norm(c["lo_y1"]), lo))
+                        _crossing(xp, time(c["lo_j"] - 1), time(c["lo_j"]), norm(c["lo_y0"]), norm(c["lo_y1"]), lo))
 
         def exit_time(jj, y0, y1, tol):
             return _crossing(xp, time(jj - 1), time(jj), y0, y1, yfinal + xp.sign(y0 - yfinal) * tol)
 
         settle = xp.where(c["s_viol"], nan, xp.where(c["s_j"] >= 0, exit_time(c["s_j"], c["s_y0"], c["s_y1"],
-                                                                                   st * xp.abs(dy)), t_first))
+                                                                                 st * xp.abs(dy)), t_first))
         transient = xp.where(c["r_viol"], nan, xp.where(c["r_j"] >= 0, exit_time(c["r_j"], c["r_y0"], c["r_y1"],
-                                                                                      st * c["m_err"]), t_first))
+                                                                                    st * c["m_err"]), t_first))
         # The normalised extremes are the extremes of y, mapped (monotone in y).
         y_hi, y_lo = xp.where(scale > 0, c["ymax"], c["ymin"]), xp.where(scale > 0, c["ymin"], c["ymax"])
         fields = dict(
