@@ -176,7 +176,7 @@ def test_evaluate_under_jit_and_grad():
     # Traced, the last formulas run in the caller's program; concrete, on the host: the
     # same keys (in order on the host; a dict through jit comes back sorted), the same
     # dtypes, the same numbers to an ulp (XLA may divide by a constant as a product with
-    # its reciprocal), subsets included.
+    # its reciprocal, and round a sample's time differently), subsets included.
     params = _random_params(4, seed=3)
     for metrics in (None, ["failed", "seg0_peak", "rmse"], ["energy_a"], []):
         kw = dict(t_final=2.0, metrics=metrics)
@@ -187,7 +187,9 @@ def test_evaluate_under_jit_and_grad():
         for k in host:
             a, b = np.asarray(host[k]), np.asarray(traced[k])
             assert a.dtype == b.dtype and a.shape == b.shape == (4,), k
-            np.testing.assert_allclose(a, b, rtol=1e-15, atol=0, err_msg=k)
+            # Times (sample index x spacing - segment start) to a few ulp of the run's
+            # time: a rise time is a difference of two such times.
+            np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-14 if k in TIME_KEYS else 0, err_msg=k)
 
 
 def test_float32_runs_stay_float32():
