@@ -232,7 +232,7 @@ class MetricsObserver:
         # One column of stepinfo state per segment (see ``_fold``): after the loop each
         # column holds its segment's state as it closed.
         segs = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape + (n_seg,), a.dtype), seg)
-        return dict(glob=glob, seg=seg, segs=segs, yfinal=yfinal, h=time_at(1) - time_at(0))
+        return dict(glob=glob, seg=seg, segs=segs, yfinal=yfinal)
 
     def block(self, state, samples: Sample, after):
         return self._fold(state, samples), None
