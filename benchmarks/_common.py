@@ -351,6 +351,24 @@ def value_and_grad_fn(simulate_fn: Callable | None = None, **kwargs: Any) -> Cal
     return lambda params, gains: jax.value_and_grad(lambda g: jnp.mean(f(params, g)))(gains)
 
 
+def adjoint_value_and_grad_fn(*, t_final: float = T_FINAL, dt: float = DT, save_every: int = SAVE_EVERY) -> Callable:
+    """``g(params, gains) -> (mean RMSE, d mean RMSE / d gains)`` by the hand-written adjoint.
+
+    The same loss as ``value_and_grad_fn`` (the mean over the batch of the RMSE of theta1
+    [rad] on every ``save_every``-th sample), streamed through the run by
+    ``evaluate(metrics=["rmse"], gradient="adjoint")`` (``jaxsim._adjoint``: checkpoints
+    or a record of the states, each step's transpose written out), the tuners' default.
+    """
+    from jaxsim import evaluate
+
+    def f(params, gains):
+        rmse = evaluate(params, gains, metrics=["rmse"], gradient="adjoint", t_final=t_final, dt=dt,
+                        save_every=save_every)["rmse"]
+        return jnp.mean(rmse)
+
+    return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)
+
+
 def gains_row(gains: Gains, j: int = 0) -> Gains:
     """Run ``j`` of a batched ``Gains`` (or the gains themselves when unbatched)."""
     if np.ndim(gains.kp) == 1:

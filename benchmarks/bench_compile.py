@@ -3,13 +3,19 @@
 The step loop is a ``lax.scan`` (its body is compiled once, whatever the step count) and
 the batch is an array axis (a shape, not a loop), so neither the horizon nor the batch
 should change the compiled program's size. This script compiles the forward run
-(``_common.forward_fn``) and the value-and-gradient (``checkpoint=True``) ahead of time,
-``jit(f).lower(...).compile()``, without running them, for horizons 1-100 s at batch 64
+(``_common.forward_fn``) and two value-and-gradients of its mean RMSE ahead of time: the
+hand-written adjoint the tuners use ("forward+grad, adjoint": ``evaluate(gradient="adjoint")``,
+``_common.adjoint_value_and_grad_fn``) and JAX's reverse mode through ``simulate``
+("forward+grad": ``checkpoint=True``). Each is compiled, ``jit(f).lower(...).compile()``,
+without running it, for horizons 1-100 s at batch 64
 and batches 1-8192 at 20 s, float64, and reports trace + lower and compile times
 separately. The persistent compilation cache is off by default and the in-memory caches
-are cleared before every repeat, so every compile is a real one.
+are cleared before every repeat, so every compile is a real one. The adjoint's program has
+one of two layouts (``jaxsim._adjoint``): a record of every state where a device's run fits
+in ``_adjoint.RECORD_BYTES`` (with two devices: batch 1 at 20 s, batch 64 at 1 and 5 s), checkpoints and a
+replay elsewhere.
 
-    python benchmarks/bench_compile.py            # full sizes (about a minute)
+    python benchmarks/bench_compile.py            # full sizes (about five minutes)
     python benchmarks/bench_compile.py --smoke
 """
 
@@ -22,14 +28,17 @@ import _common as C  # noqa: I001
 import jax
 
 FULL = dict(horizons=[1.0, 5.0, 20.0, 100.0], horizon_batch=64, batches=[1, 64, 1024, 8192], batch_horizon=20.0,
-            kinds=["forward", "forward+grad"], repeats=2)
-SMOKE = dict(horizons=[0.02], horizon_batch=2, batches=[1], batch_horizon=0.02, kinds=["forward"], repeats=1)
+            kinds=["forward", "forward+grad, adjoint", "forward+grad"], repeats=2)
+SMOKE = dict(horizons=[0.02], horizon_batch=2, batches=[1], batch_horizon=0.02,
+             kinds=["forward", "forward+grad, adjoint"], repeats=1)
 
 
 def compile_times(kind: str, batch: int, t_final: float, repeats: int) -> dict:
     params, gains = C.default_scenario(batch, "float64")
     if kind == "forward":
         fn = C.forward_fn(t_final=t_final)
+    elif kind == "forward+grad, adjoint":
+        fn = C.adjoint_value_and_grad_fn(t_final=t_final)
     else:
         fn = C.value_and_grad_fn(t_final=t_final, checkpoint=True)
     lower, comp = [], []

@@ -53,22 +53,8 @@ def _fn(kind: str, t_final: float):
     if kind == "forward":
         return C.forward_fn(t_final=t_final)
     if kind == "grad, adjoint":
-        return _adjoint_value_and_grad(t_final)
+        return C.adjoint_value_and_grad_fn(t_final=t_final)
     return C.value_and_grad_fn(t_final=t_final, checkpoint=(kind == "grad, checkpoint"))
-
-
-def _adjoint_value_and_grad(t_final: float):
-    """The same mean RMSE and gradient through ``evaluate(gradient="adjoint")`` (jaxsim._adjoint)."""
-    import jax.numpy as jnp
-
-    from jaxsim import evaluate
-
-    def f(params, gains):
-        rmse = evaluate(params, gains, metrics=["rmse"], gradient="adjoint", t_final=t_final, dt=C.DT,
-                        save_every=C.SAVE_EVERY)["rmse"]
-        return jnp.mean(rmse)
-
-    return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)
 
 
 STREAMED = dict(batches=[16, 256, 4096], t_final=2.0, horizons=[2.0, 8.0], horizon_batch=16, repeats=3, budget_s=10.0,

@@ -125,14 +125,26 @@ def summarize(out: Path) -> str:
         rows.append(("value-and-grad time / forward time", "<= 4x", _fmt(ratio, ".2f") + "x",
                      ratio is not None and ratio <= 4, "; ".join(how)))
     if cp:
-        for kind in ("forward", "forward+grad"):
+        # "forward+grad, adjoint": the tuners' gradient (issue target <= 3 s); "forward+grad":
+        # JAX's reverse mode with checkpoint=True, the alternative.
+        for kind, limit in (("forward", 5.0), ("forward+grad, adjoint", 3.0), ("forward+grad", 5.0)):
             c = [r["compile_s"] for r in cp["rows"] if r["kind"] == kind]
             if not c:
                 continue
             flat = max(v["max_over_min"] for k, v in cp["summary"].items() if k.startswith(kind + "/"))
-            rows.append((f"compile time ({kind}), flat in horizon and batch", "< 5 s, flat",
-                         f"{min(c):.2f}-{max(c):.2f} s", max(c) < 5 and flat < 2,
-                         f"largest max/min within a sweep {flat:.2f} (1-100 s at batch 64; batch 1-8192 at 20 s)"))
+            lower = [r["lower_s"] for r in cp["rows"] if r["kind"] == kind]
+
+            def series(sweep, key, unit, kind=kind):
+                rs = [r for r in cp["rows"] if r["kind"] == kind and r["sweep"] == sweep]
+                return (", ".join(f"{r[key]:g}" for r in rs) + f" {unit}: "
+                        + ", ".join(f"{r['compile_s']:.2f}" for r in rs) + " s")
+
+            rows.append((f"compile time ({kind}), flat in horizon and batch", f"< {limit:g} s, flat",
+                         f"{min(c):.2f}-{max(c):.2f} s", max(c) < limit and flat < 2,
+                         f"largest max/min within a sweep {flat:.2f}; horizon {series('horizon', 't_final', 's')} "
+                         f"(batch {cp['config']['horizon_batch']}); batch {series('batch', 'batch', 'runs')} "
+                         f"({cp['config']['batch_horizon']:g} s); tracing and lowering "
+                         f"{min(lower):.2f}-{max(lower):.2f} s apart"))
     lines = ["# Benchmark summary: the performance targets", "",
              "At batch 4096 (unless stated), float64, dt = 1 ms; every number from the results files in this "
              "folder."]
