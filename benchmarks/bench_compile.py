@@ -7,15 +7,15 @@ should change the compiled program's size. This script compiles the forward run
 hand-written adjoint the tuners use ("forward+grad, adjoint": ``evaluate(gradient="adjoint")``,
 ``_common.adjoint_value_and_grad_fn``) and JAX's reverse mode through ``simulate``
 ("forward+grad": ``checkpoint=True``). Each is compiled, ``jit(f).lower(...).compile()``,
-without running it, for horizons 1-100 s at batch 64
-and batches 1-8192 at 20 s, float64, and reports trace + lower and compile times
-separately. The persistent compilation cache is off by default and the in-memory caches
-are cleared before every repeat, so every compile is a real one. The adjoint's program has
-one of two layouts (``jaxsim._adjoint``): a record of every state where a device's run fits
-in ``_adjoint.RECORD_BYTES`` (with two devices: batch 1 at 20 s, batch 64 at 1 and 5 s), checkpoints and a
-replay elsewhere.
+without running it, for horizons 1-100 s at batch 64 and batches 1-8192 at 20 s, float64,
+and the script reports trace + lower and compile times separately. The persistent
+compilation cache is off by default and the in-memory caches are cleared before every
+repeat, so every compile is a real one. The adjoint's program has one of two layouts
+(``jaxsim._adjoint``): a record of every state where a device's run fits in
+``_adjoint.RECORD_BYTES`` (with two devices: batch 1 at 20 s, batch 64 at 1 and 5 s),
+checkpoints and a replay elsewhere.
 
-    python benchmarks/bench_compile.py            # full sizes (about five minutes)
+    python benchmarks/bench_compile.py            # full sizes (about four minutes)
     python benchmarks/bench_compile.py --smoke
 """
 

@@ -125,7 +125,7 @@ def summarize(out: Path) -> str:
         rows.append(("value-and-grad time / forward time", "<= 4x", _fmt(ratio, ".2f") + "x",
                      ratio is not None and ratio <= 4, "; ".join(how)))
     if cp:
-        # "forward+grad, adjoint": the tuners' gradient (issue target <= 3 s); "forward+grad":
+        # "forward+grad, adjoint": the tuners' gradient (wanted under 3 s); "forward+grad":
         # JAX's reverse mode with checkpoint=True, the alternative.
         for kind, limit in (("forward", 5.0), ("forward+grad, adjoint", 3.0), ("forward+grad", 5.0)):
             c = [r["compile_s"] for r in cp["rows"] if r["kind"] == kind]
