@@ -504,7 +504,9 @@ def _step_vjp(ctx, z, s: _Step, lam, P, G, aux: _Inputs, salt=None):
 # alternation, the same gradients): 16 lanes over 2 s (2 MB recorded) 3.40 forward runs
 # against 4.13 replaying, 16 over 8 s (8 MB) 3.25 against 4.00, 256 over 2 s (16 MB, 128
 # lanes per device) 3.78 against 4.13; beyond the cache recording is slower: 1024 lanes
-# over 2 s (64 MB per device) 3.79 against 3.46, 256 over 20 s (164 MB) 3.34 against 2.98.
+# over 2 s (64 MB per device) 3.79 against 3.46, 256 over 20 s (164 MB) 3.34 against 2.98:
+# a record that large is fresh memory on every call (at 4096 lanes over 2 s, 258 000 page
+# faults and 0.65 s of system CPU time per call; less user CPU time than the replay).
 REPLAY_BYTES = 3 << 19  # 1.5 MiB
 CHECKPOINT_BYTES = 64 << 20
 RECORD_BYTES = 16 << 20

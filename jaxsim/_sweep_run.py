@@ -35,7 +35,7 @@ from ._summary import metric_names as _metric_names
 from ._sensor import SENSOR_FIELDS, Sensor
 from ._sweep_spec import (Sweep, base_values, chunk_plan, make_disturbance, make_reference, row_seeds, sample_table,
                           segment_starts, sensor_active, swept_fields)
-from ._sweep_store import SweepResult, finish, merge_shards, metadata, open_out_dir, read_chunk, write_chunk
+from ._sweep_store import SweepResult, finish, metadata, open_out_dir
 
 LANES = 16
 """Per-device batches are multiples of this (see the module docstring)."""

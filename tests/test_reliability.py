@@ -9,7 +9,6 @@ with a meaningful exit status, never as a traceback.
 
 import contextlib
 import io
-import json
 import math
 import os
 import signal
