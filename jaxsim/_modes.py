@@ -47,10 +47,12 @@ def select_mode(p, if_positive, if_gap, if_negative):
     Every branch is computed (as any select under vmap): the caller keeps each one finite.
 
     Nested ``jnp.where`` (two elementwise selects): benchmarks/bench_mode_select.py times
-    the whole 20 s default scenario with each construct in this one place. ``lax.select_n``
-    on the integer mode runs at the same speed (0.996-1.016x, the same 77 fused kernels),
-    ``jnp.select`` 1.15-1.66x slower (92 kernels: it lowers to a reduction over the stacked
-    conditions), batch 1024 and 4096, float64 and float32, on a 2-core Xeon.
+    the whole 20 s default scenario with each construct in this one place (batch 1024 and
+    4096, float64 and float32). ``lax.select_n`` on the integer mode compiles to as many
+    kernels (86 and 113) and runs within the machine's noise of it (0.83-1.16x in two runs
+    on a 2-core AMD EPYC, either side of 1); ``jnp.select`` always adds kernels (103 and
+    130: it lowers to an argmax over the stacked conditions, then ``select_n``) and ran
+    1.0-1.58x slower (1.17x or more in 6 of the 8 cases).
     """
     return jnp.where(p == POSITIVE_CONTACT, if_positive, jnp.where(p == NEGATIVE_CONTACT, if_negative, if_gap))
 
