@@ -170,10 +170,12 @@ def summarize(out: Path) -> str:
     lines += [f"- {n}: {d['machine'].get('timestamp', '?')}, {d['machine'].get('cpu_model', '?')}, "
               f"{d['machine'].get('clock_ghz', float('nan')):.2f} GHz, load average (1/5/15 min) at the end "
               f"{d['machine'].get('load_average_1_5_15')}" for n, d in data.items() if d]
-    changes = sorted({f for d in data.values() if d for f in d["machine"].get("jaxsim_uncommitted_changes", [])})
     commits = sorted({d["machine"].get("git_commit") for d in data.values() if d} - {None})
-    lines += ["", f"Commit(s): {', '.join(commits)}" + (f"; uncommitted changes under jaxsim/: {', '.join(changes)}"
-                                                          if changes else "") + "."]
+    # A run made on a working tree that differed from its commit under jaxsim/, by script.
+    changes = [f"{n} ({', '.join(d['machine']['jaxsim_uncommitted_changes'])})" for n, d in data.items()
+               if d and d["machine"].get("jaxsim_uncommitted_changes")]
+    lines += ["", f"Commit(s): {', '.join(commits)}" + (f"; runs made with uncommitted changes under jaxsim/: "
+                                                          f"{'; '.join(changes)}" if changes else "") + "."]
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
