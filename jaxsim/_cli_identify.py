@@ -67,7 +67,8 @@ def read_csv(path: str) -> dict:
     import numpy as np
 
     try:
-        with open(path, newline="") as fh:
+        # utf-8-sig: a spreadsheet's CSV export may start with a byte-order mark.
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.reader(fh))
     except OSError as err:
         raise ValueError(f"{path}: cannot read ({err.strerror})") from None
@@ -79,6 +80,8 @@ def read_csv(path: str) -> dict:
     missing = [c for c in COLUMNS if c not in header]
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing}; need {', '.join(COLUMNS)} (found {header})")
+    if len(rows) < 2:
+        raise ValueError(f"{path}: a header row and no data; need samples of {', '.join(COLUMNS)} below it")
     cols = {c: header.index(c) for c in COLUMNS}
     out = {c: np.empty(len(rows) - 1) for c in COLUMNS}
     for i, row in enumerate(rows[1:]):
@@ -120,7 +123,19 @@ def _gains(path):
     table = data.get("gains", data) if isinstance(data, dict) else None
     if not isinstance(table, dict):
         raise ValueError(f"--gains {path}: expected an object of kp0 ... kd2, N (or {{'gains': {{...}}}})")
-    return Gains.from_flat({k: float(v) for k, v in table.items()})
+    from . import GAIN_FIELDS
+
+    values = {}
+    for k, v in table.items():
+        if k not in GAIN_FIELDS:
+            raise ValueError(f"--gains {path}: unknown field {k!r}; fields: {', '.join(GAIN_FIELDS)}")
+        if v is None and k == "B_hat":
+            v = float("nan")  # null (strict JSON for NaN): the plant's backlash, as Gains.B_hat = NaN
+        # bool is an int to Python: true would read as 1.0.
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"--gains {path}: {k} must be a number, got {json.dumps(v)}")
+        values[k] = float(v)
+    return Gains.from_flat(values)
 
 
 def plot_fit(result, measured):

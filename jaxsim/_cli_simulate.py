@@ -7,7 +7,6 @@ side, and writes ``simulate.png`` (tracking, voltages, mode) and ``metrics.json`
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -31,7 +30,7 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .cli import prepare_out_dir
+    from .cli import prepare_out_dir, write_json
 
     check_args(args)
     prepare_out_dir(args.out)
@@ -65,8 +64,9 @@ def run(args: argparse.Namespace) -> int:
     for k in rows:
         a, b = (float(metrics[c][k]) for c in ("switched", "drive_only"))
         print(f"  {k:34s} {a:12.5g} {b:12.5g}")
-    with open(os.path.join(args.out, "metrics.json"), "w") as f:
-        json.dump({c: {k: np.asarray(v).tolist() for k, v in m.items()} for c, m in metrics.items()}, f, indent=1)
+    # Strict JSON: a diverged run's NaN metrics are written as null.
+    write_json(os.path.join(args.out, "metrics.json"),
+               {c: {k: np.asarray(v).tolist() for k, v in m.items()} for c, m in metrics.items()})
     if not args.no_plot:
         from .plotting import plot_runs
 

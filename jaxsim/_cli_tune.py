@@ -10,7 +10,6 @@ and the optimiser history (``history.csv``) to ``--out``.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 
@@ -57,8 +56,18 @@ def check_args(args: argparse.Namespace) -> None:
         raise UsageError(f"--mask {args.mask!r}: {err}") from None
 
 
+def write_history(path: str, h) -> None:
+    """A tuning history as CSV, one row per step, the floats in full precision (the repr
+    of a Python float: a numpy scalar's would read ``np.float64(...)``)."""
+    with open(path, "w") as fh:
+        fh.write("step,loss_rad,rmse_mean_rad,grad_norm,n_diverged,wall_time_s\n")
+        for k in range(len(h.loss)):
+            fh.write(f"{k},{float(h.loss[k])!r},{float(h.rmse_mean[k])!r},{float(h.grad_norm[k])!r},"
+                     f"{int(h.n_diverged[k])},{float(h.wall_time[k]):.3f}\n")
+
+
 def run(args: argparse.Namespace) -> int:
-    from .cli import prepare_out_dir
+    from .cli import prepare_out_dir, write_json
 
     check_args(args)
     prepare_out_dir(args.out)
@@ -84,13 +93,10 @@ def run(args: argparse.Namespace) -> int:
                risk=args.risk, cvar_alpha=args.alpha, t_final=args.t_final, dt=args.dt, checkpoint=True,
                verbose=max(1, args.steps // 10))
     flat = {k: float(v) for k, v in res.gains.to_flat().items()}
-    with open(os.path.join(args.out, "gains.json"), "w") as fh:
-        json.dump({"gains": flat, "loss_rad": res.loss, "initial_loss_rad": res.initial_loss,
-                   "method": res.method}, fh, indent=1)
-    h = res.history
-    with open(os.path.join(args.out, "history.csv"), "w") as fh:
-        fh.write("step,loss_rad,rmse_mean_rad,grad_norm,n_diverged,wall_time_s\n")
-        for k in range(len(h.loss)):
-            fh.write(f"{k},{h.loss[k]!r},{h.rmse_mean[k]!r},{h.grad_norm[k]!r},{h.n_diverged[k]},{h.wall_time[k]:.3f}\n")
+    # Strict JSON (a NaN loss as null).
+    write_json(os.path.join(args.out, "gains.json"), {"gains": flat, "loss_rad": float(res.loss),
+                                                       "initial_loss_rad": float(res.initial_loss),
+                                                       "method": res.method})
+    write_history(os.path.join(args.out, "history.csv"), res.history)
     print(f"loss {res.initial_loss:.6f} -> {res.loss:.6f} rad; wrote {args.out}/gains.json and history.csv")
     return 0

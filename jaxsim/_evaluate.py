@@ -300,7 +300,8 @@ class MetricsObserver:
         names = metric_names(len(self.starts))
         wanted = set(names if self.keys is None else self.keys)
         if wanted & {"lost", "not_settled", "failed"}:
-            wanted |= {"max_abs_error"} | ({f"seg{len(self.starts) - 1}_settling_time"} if self.starts else set())
+            last = len(self.starts) - 1
+            wanted |= {"max_abs_error"} | ({f"seg{last}_settling_time", f"seg{last}_overshoot"} if self.starts else set())
         leaves = [a for m, acc in _ACCUMULATORS.items() if m in wanted for a in acc]
         entries = [(i, k) for k in range(len(self.starts)) for i, f in enumerate(STEP_FIELDS)
                    if f"seg{k}_{f}" in wanted]
@@ -638,8 +639,8 @@ def evaluate(
     if segment_starts is None:
         segment_starts = reference_segments(reference, setup.t_final)
     starts = tuple(float(s) for s in segment_starts)
-    if list(starts) != sorted(starts):
-        raise ValueError(f"segment_starts must be increasing [s], got {list(starts)}")
+    if not (np.all(np.isfinite(starts)) and np.all(np.diff(starts) > 0)):
+        raise ValueError(f"segment_starts [s] must be finite and strictly increasing, got {list(starts)}")
     names = metric_names(len(starts))
     if metrics is not None:
         unknown = [m for m in metrics if m not in names]

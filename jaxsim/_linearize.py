@@ -105,6 +105,19 @@ def equilibrium(params, mode: int) -> jax.Array:
     return jnp.stack([zero, zero, theta_p, zero, zero, zero])
 
 
+def _check_one_plant(params) -> None:
+    """A ValueError for concrete params that are not one valid plant (traced leaves pass:
+    under vmap each is one plant's)."""
+    from ._params import PARAM_FIELDS
+
+    for k in PARAM_FIELDS:
+        v = getattr(params, k)
+        if not isinstance(v, jax.core.Tracer) and np.ndim(v):
+            raise ValueError(f"linearize: params must be one plant (scalar leaves), but Params.{k} has shape "
+                             f"{np.shape(v)}: jax.vmap over the batch, or pick one plant")
+    params.validate()
+
+
 def linearize(params, mode: int, *, anti_drive_connected: bool = True, x_eq: Optional[Any] = None) -> StateSpace:
     """Linearise the plant of contact mode ``mode`` at its upright equilibrium.
 
@@ -124,6 +137,7 @@ def linearize(params, mode: int, *, anti_drive_connected: bool = True, x_eq: Opt
         ``StateSpace`` with A (6, 6), B (6, 2) (inputs V_d, V_a [V]), C (1, 6), D (1, 2);
         state order [theta1, omega1, theta_p, omega_p, i_d, i_a].
     """
+    _check_one_plant(params)
     x_eq = equilibrium(params, mode) if x_eq is None else jnp.asarray(x_eq)
     u_eq = jnp.zeros((2,), dtype=x_eq.dtype)
     p = jnp.asarray(mode, dtype=jnp.int32)

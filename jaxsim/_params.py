@@ -69,6 +69,15 @@ def _default_float() -> Any:
     return jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
 
 
+def _float_dtype(dtype: Any) -> Any:
+    """``dtype``, or the default float for None; a ValueError for a non-floating dtype."""
+    if dtype is None:
+        return _default_float()
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"dtype must be a floating dtype (float32 or float64), got {np.dtype(dtype)}")
+    return dtype
+
+
 @functools.partial(jax.tree_util.register_dataclass, data_fields=list(PARAM_FIELDS), meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class Params:
@@ -150,7 +159,7 @@ class Params:
         extra = [k for k in values if k not in PARAM_FIELDS]
         if missing or extra:
             raise ValueError(f"Params.from_dict: missing fields {missing}, unknown fields {extra}")
-        dtype = _default_float() if dtype is None else dtype
+        dtype = _float_dtype(dtype)
         return cls(**{k: jnp.asarray(values[k], dtype=dtype) for k in PARAM_FIELDS})
 
     def to_dict(self) -> dict[str, Any]:
@@ -265,7 +274,7 @@ class Gains:
     @classmethod
     def default(cls, dtype: Any = None) -> "Gains":
         """Gains that stabilise ``Params.default()``; see ``DEFAULT_GAINS_SOURCE``."""
-        dtype = _default_float() if dtype is None else dtype
+        dtype = _float_dtype(dtype)
         return cls(*(jnp.asarray(v, dtype=dtype) for v in _DEFAULT_GAINS),
                    **{k: jnp.asarray(v, dtype=dtype) for k, v in _CONTROLLER_DEFAULTS.items()})
 
@@ -274,7 +283,7 @@ class Gains:
         """Build from array-likes, converting to ``dtype`` (default as ``Params.default``).
 
         ``controller`` may give any of Tt, B_hat, preload, k_bi (defaults otherwise)."""
-        dtype = _default_float() if dtype is None else dtype
+        dtype = _float_dtype(dtype)
         extra = set(controller) - set(CONTROLLER_FIELDS[1:])
         if extra:
             raise ValueError(f"Gains.from_arrays: unknown field(s) {sorted(extra)}; fields: {CONTROLLER_FIELDS}")
@@ -304,7 +313,7 @@ class Gains:
         extra = [k for k in values if k not in GAIN_FIELDS]
         if extra:
             raise ValueError(f"Gains.from_flat: unknown field(s) {extra}; fields: {GAIN_FIELDS}")
-        dtype = _default_float() if dtype is None else dtype
+        dtype = _float_dtype(dtype)
         base = (cls.default(dtype) if default is None else default).to_flat()
         base.update(values)
         arrays = {}
@@ -315,7 +324,7 @@ class Gains:
         return cls(**arrays, **{k: jnp.asarray(base[k], dtype) for k in CONTROLLER_FIELDS})
 
     def validate(self) -> "Gains":
-        """Raise ``ValueError`` if a gain array is not (..., 3), is NaN, or N <= 0."""
+        """Raise ``ValueError`` if a gain array is not (..., 3) or not finite, or N <= 0."""
         for k in ("kp", "ki", "kd"):
             v = getattr(self, k)
             shape = np.shape(v)
@@ -324,8 +333,8 @@ class Gains:
                     f"Gains.{k} must have shape (..., 3), one gain per contact mode (0 positive, "
                     f"1 gap, 2 negative); got shape {shape}"
                 )
-            if not isinstance(v, jax.core.Tracer) and np.isnan(np.asarray(v, dtype=float)).any():
-                raise ValueError(f"Gains.{k} contains NaN")
+            if not isinstance(v, jax.core.Tracer) and not np.isfinite(np.asarray(v, dtype=float)).all():
+                raise ValueError(f"Gains.{k} must be finite, got NaN or inf")
         rules = {"N": ("derivative filter", "rad/s", "> 0"), "Tt": ("tracking time constant", "s", "> 0"),
                  "B_hat": ("assumed backlash", "m", ">= 0 or NaN (the plant's B)"),
                  "preload": ("preload torque", "N m", "finite"), "k_bi": ("gap-closing gain", "V/rad", ">= 0")}

@@ -38,7 +38,7 @@ DEFAULT_T_FINAL = 20.0  # s
 @functools.partial(
     jax.tree_util.register_dataclass,
     data_fields=["t", "x", "mode", "u", "ref", "controller_state", "diverged"],
-    meta_fields=[],
+    meta_fields=["segment_starts"],
 )
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
@@ -56,6 +56,11 @@ class Trajectory:
             state xf [rad].
         diverged: (*batch,) True where the run left the bound ``divergence_threshold`` or
             became non-finite; its state is frozen there and reported as NaN.
+        segment_starts: start times [s] of the reference's constant pieces before t_final
+            (``reference_segments``; () for a smooth reference), which ``summarize`` takes
+            for its step metrics, as ``evaluate`` does; None where they are not known (a
+            reference traced inside jit): ``summarize`` then finds them in ``ref``.
+            Static (pytree metadata).
     """
 
     t: jax.Array
@@ -65,6 +70,7 @@ class Trajectory:
     ref: jax.Array
     controller_state: jax.Array
     diverged: jax.Array
+    segment_starts: Optional[tuple[float, ...]] = None
 
     @property
     def theta1(self) -> jax.Array:
@@ -89,6 +95,24 @@ def _leaf_batch_shape(params: Params, gains: Gains, x0, disturbance=None, sensor
         return tuple(np.broadcast_shapes(*shapes))
     except ValueError as err:
         raise ValueError(f"batch shapes of params, gains, x0, disturbance and sensor do not broadcast: {err}") from None
+
+
+def _lists_as_arrays(params, gains):
+    """``params`` and ``gains`` with fields given as Python lists or tuples made arrays (a
+    list would be a pytree node, not a leaf), in the dtype of the other parameters."""
+    def lists(obj):
+        if not dataclasses.is_dataclass(obj):
+            return ()  # _validate names the wrong type
+        return tuple(f.name for f in dataclasses.fields(obj) if isinstance(getattr(obj, f.name), (list, tuple)))
+
+    lp, lg = lists(params), lists(gains)
+    if not (lp or lg):
+        return params, gains
+    rest = [getattr(params, f.name) for f in dataclasses.fields(params) if f.name not in lp] \
+        if dataclasses.is_dataclass(params) else []
+    dtype = jnp.result_type(*rest) if rest else jnp.result_type(float)
+    as_arrays = lambda obj, names: dataclasses.replace(obj, **{k: np.asarray(getattr(obj, k), dtype) for k in names})
+    return (as_arrays(params, lp) if lp else params), (as_arrays(gains, lg) if lg else gains)
 
 
 def _any_set(*values, ignore_nan=False) -> bool:
@@ -146,13 +170,22 @@ def _validate(params, gains, reference, t_final, dt, controller, contact_law, me
         raise ValueError(f"save_every = {save_every} does not divide the {n_steps} steps")
     sample_every = None
     if controller_period is not None:
-        ts = float(controller_period)
+        try:
+            ts = float(controller_period)
+        except (TypeError, ValueError, jax.errors.ConcretizationTypeError):
+            ts = math.nan
+        if not (math.isfinite(ts) and ts > 0):
+            raise ValueError(f"controller_period must be a finite number > 0 [s] or None, got {controller_period!r}")
         sample_every = round(ts / dt)
         if sample_every < 1 or abs(sample_every * dt - ts) > 1e-9 * ts:
             raise ValueError(f"controller_period = {ts} s must be a whole number (>= 1) of steps dt = {dt} s")
     if not is_signal(reference):
         raise ValueError("reference must be a jaxsim reference (paper_reference, step, steps, square_wave, sine, samples)")
     _check_samples("reference", reference, n_steps, dt)
+    shared = signal_batch_shape(reference)
+    if shared:
+        raise ValueError(f"reference: one reference drives every run of a call, so its values take no batch axis "
+                         f"(got batch shape {shared}); run each reference in a call of its own")
     if disturbance is not None:
         if not is_signal(disturbance):
             raise ValueError("disturbance must be a jaxsim signal [N m] (step, steps, square_wave, sine, samples, "
@@ -169,8 +202,13 @@ def _validate(params, gains, reference, t_final, dt, controller, contact_law, me
         raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {anti_windup!r}")
     if mode_temperature is not None and not (isinstance(mode_temperature, jax.core.Tracer) or float(mode_temperature) > 0):
         raise ValueError(f"mode_temperature must be > 0 [rad] or None, got {mode_temperature!r}")
-    if not (divergence_threshold > 0):
-        raise ValueError(f"divergence_threshold must be > 0, got {divergence_threshold!r}")
+    if not isinstance(divergence_threshold, jax.core.Tracer):
+        try:
+            threshold = float(divergence_threshold)
+        except (TypeError, ValueError):
+            threshold = math.nan
+        if not threshold > 0:
+            raise ValueError(f"divergence_threshold must be a number > 0 (inf: never), got {divergence_threshold!r}")
     params.validate()
     gains.validate()
     if x0 is not None:
@@ -281,7 +319,21 @@ def simulate(
                     divergence_threshold=divergence_threshold, mode_temperature=mode_temperature,
                     devices=devices, lane_block=lane_block, disturbance=disturbance, sensor=sensor,
                     anti_windup=anti_windup, _drive_only=_drive_only)
-    return run(setup, TrajectoryObserver(buffered=not checkpoint))
+    traj = run(setup, TrajectoryObserver(buffered=not checkpoint))
+    return dataclasses.replace(traj, segment_starts=_known_segments(reference, setup.t_final))
+
+
+def _known_segments(reference, t_final: float) -> Optional[tuple[float, ...]]:
+    """``reference_segments`` of a concrete reference (None: the paper's); None for a traced one."""
+    from ._summary import reference_segments
+
+    try:
+        if reference is None:
+            with jax.ensure_compile_time_eval():  # concrete even where simulate is traced
+                reference = paper_reference()
+        return reference_segments(reference, t_final)
+    except (ValueError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,6 +375,12 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
                              "controller='switched' and the hard mode switch (mode_temperature=None)")
         if np.shape(_drive_only) != ():
             raise ValueError(f"_drive_only must be a boolean scalar, got shape {np.shape(_drive_only)}")
+    params, gains = _lists_as_arrays(params, gains)
+    if isinstance(params, Params):
+        kind = np.dtype(jnp.result_type(*jax.tree_util.tree_leaves(params)))
+        if not jnp.issubdtype(kind, jnp.floating):
+            raise ValueError(f"params must hold floating-point values (float32 or float64), got {kind}: "
+                             "e.g. Params.default(dtype='float32')")
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
         params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
@@ -348,6 +406,9 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
         controller_state0 = jnp.zeros((2,), dtype=dtype)
     elif np.shape(controller_state0)[-1:] != (2,):
         raise ValueError(f"controller_state0 must have shape (..., 2) [q, xf], got {np.shape(controller_state0)}")
+    elif not isinstance(controller_state0, jax.core.Tracer) and not np.isfinite(
+            np.asarray(controller_state0, dtype=float)).all():
+        raise ValueError("controller_state0 contains NaN or inf")
     x0 = jnp.asarray(x0, dtype)
     c0 = jnp.asarray(controller_state0, dtype)
     lead = np.broadcast_shapes(x0.shape[:-1], c0.shape[:-1])
@@ -357,6 +418,9 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
     if sensor is not None:
         sensor = sensor.canonical(dtype)
     batch_shape = _leaf_batch_shape(params, gains, z0, disturbance, sensor)
+    if 0 in batch_shape:
+        raise ValueError(f"the batch is empty (batch shape {tuple(batch_shape)}): a leaf of params, gains, x0, "
+                         "disturbance or sensor has a zero-length batch axis")
     arrays = (params, gains, reference, z0, jnp.asarray(dt, dtype=dtype), jnp.asarray(divergence_threshold, dtype=dtype),
               None if mode_temperature is None else jnp.asarray(mode_temperature, dtype=dtype), disturbance, sensor,
               None if _drive_only is None else jnp.asarray(_drive_only, dtype=bool))

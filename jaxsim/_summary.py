@@ -46,7 +46,8 @@ METRICS: dict[str, tuple[str, str]] = {
                                  "the voltage_limit option (default inf: 0); a headroom below the saturation"),
     "diverged": ("bool", "the state left divergence_threshold or became non-finite (floats NaN, counts -1)"),
     "lost": ("bool", "not diverged, but |theta1 - r| > pi/2 rad at some sample"),
-    "not_settled": ("bool", "neither, but theta1 is outside the settling band of the last segment at t_final"),
+    "not_settled": ("bool", "neither, but theta1 is outside the settling band of the last segment at t_final "
+                            "(not judged where that segment has no step: its level equals theta1 at its start)"),
     "failed": ("bool", "diverged or lost or not_settled (the causes are exclusive, in this order)"),
 }
 
@@ -128,9 +129,11 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
     Args:
         traj: a ``Trajectory``.
         segment_starts: start times [s] of the constant pieces of the reference, for the
-            per-segment step metrics; default: found from ``traj.ref`` (needs concrete
-            values; pass them explicitly under jit, e.g. ``reference_segments(ref, t_final)``,
-            and ``()`` for a smooth reference).
+            per-segment step metrics; default: ``traj.segment_starts`` (those of the
+            reference ``simulate`` ran, as ``evaluate`` takes them: none for a smooth
+            reference, a jump at t_final not counted), else found from ``traj.ref`` (needs
+            concrete values; pass them explicitly under jit, e.g.
+            ``reference_segments(ref, t_final)``).
         settling_threshold: the settling band of the step metrics, a fraction of each
             step (MATLAB's SettlingTimeThreshold, default 0.02).
         voltage_limit: V_lim of ``voltage_excess_ms`` [V] (default inf).
@@ -147,7 +150,12 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
         metrics are NaN and its counts -1.
     """
     if segment_starts is None:
-        segment_starts = segment_starts_from_ref(np.asarray(traj.t), np.asarray(traj.ref))
+        segment_starts = getattr(traj, "segment_starts", None)
+    if segment_starts is None:
+        t = np.asarray(traj.t)
+        # A jump at the last sample starts no segment (the run ends there; as
+        # ``reference_segments`` leaves out a jump at t_final).
+        segment_starts = [s for s in segment_starts_from_ref(t, np.asarray(traj.ref)) if s < t[-1]] or [float(t[0])]
     starts = tuple(float(s) for s in segment_starts)
     y = traj.x[..., 0]
     err = jnp.abs(y - traj.ref)
@@ -195,11 +203,15 @@ def _with_flags(out: dict, diverged, starts, xp=jnp) -> dict:
     for k, v in out.items():
         out[k] = xp.where(diverged, xp.asarray(np.nan if v.dtype.kind == "f" else -1, v.dtype), v)
     out["diverged"] = diverged
-    settle = f"seg{len(starts) - 1}_settling_time"
-    if "max_abs_error" in out and (settle in out or not starts):
+    settle, over = f"seg{len(starts) - 1}_settling_time", f"seg{len(starts) - 1}_overshoot"
+    if "max_abs_error" in out and (not starts or (settle in out and over in out)):
         lost = ~diverged & (out["max_abs_error"] > FAILURE_ERROR)
-        # Outside the settling band of the last reference segment at t_final.
-        unsettled = xp.isnan(out[settle]) if starts else xp.zeros_like(diverged)
+        # Outside the settling band of the last reference segment at t_final. A last
+        # segment without a step (its level equals theta1 at its start: a regulation run,
+        # a step after t_final) has no band, 2 % of nothing: its step-relative fields are
+        # NaN (the overshoot among them, which is finite wherever there is a step), and
+        # the run is not judged unsettled.
+        unsettled = (xp.isnan(out[settle]) & ~xp.isnan(out[over])) if starts else xp.zeros_like(diverged)
         out["lost"] = lost
         out["not_settled"] = ~diverged & ~lost & unsettled
         out["failed"] = diverged | lost | unsettled

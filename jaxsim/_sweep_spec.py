@@ -818,9 +818,10 @@ def validate(spec: Sweep, _labels: Sequence[str] | None = None) -> None:
         raise ValueError(f"[simulation] settling_threshold must be in (0, 1), got {spec.settling_threshold}")
     if spec.controller_period is not None:
         _check_number_option("controller_period", spec.controller_period, positive=True)
+        if not math.isfinite(spec.controller_period):
+            raise ValueError(f"[simulation] controller_period must be finite [s], got {spec.controller_period!r}")
         k = round(spec.controller_period / spec.dt)
-        if not math.isfinite(spec.controller_period) or k < 1 or abs(k * spec.dt - spec.controller_period) > \
-                1e-9 * spec.controller_period:
+        if k < 1 or abs(k * spec.dt - spec.controller_period) > 1e-9 * spec.controller_period:
             raise ValueError(f"[simulation] controller_period = {spec.controller_period} s must be a whole number "
                              f"(>= 1) of steps dt = {spec.dt} s")
     resolved_reference(spec.reference)
@@ -833,6 +834,13 @@ def validate(spec: Sweep, _labels: Sequence[str] | None = None) -> None:
     elif "disturbance_scale" in seen:
         raise ValueError(f"{seen['disturbance_scale']}: disturbance_scale scales the [disturbance] signal, "
                          "but the sweep has none")
+    # A swept controller field that no run reads would give rows that differ in name only.
+    readers = {"Tt": (spec.anti_windup == "back_calculation", 'anti_windup = "back_calculation" in [simulation]'),
+               "preload": ("preload" in spec.controllers, 'the "preload" controller in controllers'),
+               "k_bi": ("backlash_inverse" in spec.controllers, 'the "backlash_inverse" controller in controllers')}
+    for field, (read, needs) in readers.items():
+        if field in seen and not read:
+            raise ValueError(f"{seen[field]}: {field} is swept, but no run of this sweep reads it (it needs {needs})")
 
 
 def _host64():

@@ -503,10 +503,21 @@ class SweepResult:
         return Sweep.from_dict(self.meta["spec"])
 
     def where(self, **equals: Any) -> np.ndarray:
-        """Boolean row mask where every given column equals the given value."""
+        """Boolean row mask where every given column equals the given value.
+
+        Raises:
+            KeyError: for a column the result does not have.
+            ValueError: for a text value (a controller's name, say) that no row holds: a
+                misspelt name would otherwise select nothing, silently.
+        """
         mask = np.ones(len(self), bool)
         for k, v in equals.items():
-            mask &= self.columns[k] == v
+            if k not in self.columns:
+                raise KeyError(f"no column {k!r}; columns: {', '.join(self.columns)}")
+            col = self.columns[k]
+            if isinstance(v, str) and col.dtype.kind in "US" and not np.any(col == v):
+                raise ValueError(f"no row has {k} = {v!r}; its values: {', '.join(map(repr, np.unique(col).tolist()))}")
+            mask &= col == v
         return mask
 
     def n_diverged(self) -> int:

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import math
 import os
 import sys
@@ -131,6 +132,22 @@ def prepare_out_dir(path: str, option: str = "--out") -> None:
     except OSError as err:
         reason = err.strerror or str(err)
         raise OSError(err.errno, f"cannot write to {option} {path!r}: {reason}") from None
+
+
+def write_json(path: str, obj) -> None:
+    """``obj`` as strict JSON: non-finite numbers (a diverged run's NaN metrics) as null,
+    which every JSON parser reads (NaN and Infinity are not JSON)."""
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    with open(path, "w") as fh:
+        json.dump(clean(obj), fh, indent=1, allow_nan=False)
 
 
 # --------------------------------------------------------------------------------------

@@ -332,7 +332,7 @@ def test_gains_of_wrong_shape(shape):
 def test_bad_filter_coefficient_and_nan_gain():
     with pytest.raises(ValueError, match=r"Gains\.N"):
         simulate(P, Gains(kp=G.kp, ki=G.ki, kd=G.kd, N=jnp.asarray(0.0)), t_final=0.1)
-    with pytest.raises(ValueError, match=r"Gains\.ki contains NaN"):
+    with pytest.raises(ValueError, match=r"Gains\.ki must be finite"):
         simulate(P, Gains(kp=G.kp, ki=G.ki.at[1].set(jnp.nan), kd=G.kd, N=G.N), t_final=0.1)
 
 

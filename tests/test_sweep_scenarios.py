@@ -95,6 +95,13 @@ def test_fingerprint_covers_the_scenario():
     (dict(simulation={"t_final": 0.6, "anti_windup": "soft"}), "anti_windup must be one of"),
     (dict(grid=[{"field": "Tt", "values": [0.5, 0.0]}]), "Tt must be > 0"),
     (dict(grid=[{"field": "counts_theta1", "values": [1024, 2048.5]}]), "whole number"),
+    # Swept fields no run reads would give rows that differ in name only.
+    (dict(controllers=["switched"], simulation={"t_final": 0.6}, grid=[{"field": "Tt", "values": [0.5, 1.0]}]),
+     'Tt is swept, but no run of this sweep reads it \\(it needs anti_windup = "back_calculation"'),
+    (dict(controllers=["switched"], grid=[{"field": "preload", "values": [0.0, 0.5]}]),
+     'preload is swept, but no run of this sweep reads it \\(it needs the "preload" controller'),
+    (dict(grid=[{"field": "k_bi", "values": [0.0, 1.0]}]), 'k_bi is swept, but no run of this sweep reads it'),
+    (dict(simulation={"t_final": 0.6, "controller_period": float("inf")}), "controller_period must be finite"),
 ])
 def test_bad_scenarios_are_refused(change, match):
     doc = {k: v for k, v in {**DOC, **change}.items() if v is not None}

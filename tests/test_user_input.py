@@ -1,0 +1,183 @@
+"""Unusual and bad input to the simulation entry points and the files the command line writes.
+
+Bad concrete input is refused with a ValueError naming the argument before anything is
+traced; unusual but valid input (lists as leaves, a jump at t_final, smooth references,
+a step of size zero) gives the same metrics through ``summarize(simulate(...))`` as
+through ``evaluate``. float64, horizons of 0.05-0.3 s.
+"""
+
+import dataclasses
+import json
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxsim
+from jaxsim._cli_identify import _gains, read_csv
+from jaxsim._cli_tune import write_history
+from jaxsim.cli import write_json
+
+P = jaxsim.Params.default()
+G = jaxsim.Gains.default()
+SHORT = dict(t_final=0.05, metrics=["rmse"])
+
+
+@pytest.fixture
+def no_simulation(monkeypatch):
+    """The checks must refuse before anything runs: running at all is a failure here."""
+    import jaxsim._simulate as S
+
+    def ran(*args, **kwargs):
+        raise AssertionError("a simulation ran before the input was refused")
+
+    monkeypatch.setattr(S, "run", ran)
+    import jaxsim._evaluate as E
+
+    monkeypatch.setattr(E, "run", ran)
+
+
+@pytest.mark.parametrize("case, call, match", [
+    ("empty batch", lambda: jaxsim.evaluate(dataclasses.replace(P, B=jnp.zeros((0,))), G, **SHORT),
+     r"the batch is empty \(batch shape \(0,\)\)"),
+    ("integer params", lambda: jaxsim.evaluate(jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.int32), P), G,
+                                               **SHORT), "params must hold floating-point values"),
+    ("batched reference", lambda: jaxsim.evaluate(P, G, jaxsim.step(level=jnp.array([0.5, 1.0])), **SHORT),
+     r"one reference drives every run of a call, so its values take no batch axis \(got batch shape \(2,\)\)"),
+    ("infinite kp", lambda: jaxsim.evaluate(P, dataclasses.replace(G, kp=G.kp.at[0].set(jnp.inf)), **SHORT),
+     "Gains.kp must be finite"),
+    ("controller_period inf", lambda: jaxsim.evaluate(P, G, controller_period=float("inf"), **SHORT),
+     "controller_period must be a finite number > 0"),
+    ("controller_period nan", lambda: jaxsim.simulate(P, G, t_final=0.05, controller_period=float("nan")),
+     "controller_period must be a finite number > 0"),
+    ("divergence_threshold text", lambda: jaxsim.evaluate(P, G, divergence_threshold="x", **SHORT),
+     "divergence_threshold must be a number > 0"),
+    ("NaN controller_state0", lambda: jaxsim.evaluate(P, G, controller_state0=[np.nan, 0.0], **SHORT),
+     "controller_state0 contains NaN or inf"),
+    ("repeated segment start", lambda: jaxsim.evaluate(P, G, t_final=0.05, segment_starts=[0.0, 0.0]),
+     r"segment_starts \[s\] must be finite and strictly increasing"),
+    ("NaN segment start", lambda: jaxsim.evaluate(P, G, t_final=0.05, segment_starts=[float("nan")]),
+     r"segment_starts \[s\] must be finite and strictly increasing"),
+    ("batched params to pidtune", lambda: jaxsim.pidtune_modes(dataclasses.replace(P, B=jnp.array([1e-4, 2e-4]))),
+     r"params must be one plant \(scalar leaves\), but Params.B has shape \(2,\)"),
+    ("NaN params to pidtune", lambda: jaxsim.pidtune_modes(dataclasses.replace(P, m=jnp.nan)), "Params.m is NaN"),
+])
+def test_bad_input_is_refused_before_any_run(no_simulation, case, call, match):
+    with pytest.raises(ValueError, match=match):
+        call()
+
+
+def test_integer_dtypes_are_refused_where_params_and_gains_are_built():
+    for build in (lambda: jaxsim.Params.default(dtype="int32"), lambda: jaxsim.Gains.default(dtype="int64"),
+                  lambda: jaxsim.Gains.from_flat({"kp0": 1.0}, dtype="int32")):
+        with pytest.raises(ValueError, match=r"dtype must be a floating dtype \(float32 or float64\), got int"):
+            build()
+
+
+def test_lists_as_leaves_are_arrays_of_the_run_dtype():
+    arrays = jaxsim.evaluate(dataclasses.replace(P, B=jnp.array([1e-4, 2e-4])), G, **SHORT)["rmse"]
+    lists = jaxsim.evaluate(dataclasses.replace(P, B=[1e-4, 2e-4]), G, **SHORT)["rmse"]
+    np.testing.assert_array_equal(np.asarray(lists), np.asarray(arrays))
+    gains = jaxsim.Gains(kp=[list(map(float, G.kp))], ki=list(map(float, G.ki)), kd=tuple(map(float, G.kd)),
+                         N=G.N, Tt=G.Tt, B_hat=G.B_hat, preload=G.preload, k_bi=G.k_bi)
+    np.testing.assert_array_equal(np.asarray(jaxsim.evaluate(P, gains, **SHORT)["rmse"]),
+                                  np.asarray(jaxsim.evaluate(P, G, **SHORT)["rmse"])[None])
+    # float32 parameters stay float32 with a list among them (not promoted to float64).
+    p32 = dataclasses.replace(jaxsim.Params.default(dtype="float32"), B=[1e-4, 2e-4])
+    assert jaxsim.evaluate(p32, jaxsim.Gains.default(dtype="float32"), **SHORT)["rmse"].dtype == jnp.float32
+
+
+def _same_metrics(traj_metrics, streamed):
+    assert set(traj_metrics) == set(streamed)
+    for k, v in streamed.items():
+        np.testing.assert_allclose(np.asarray(traj_metrics[k], float), np.asarray(v, float), rtol=1e-9, atol=1e-12,
+                                   err_msg=k)
+
+
+@pytest.mark.parametrize("reference, options, starts", [
+    (jaxsim.step(level=1.0, t_step=0.2), dict(t_final=0.2), (0.0,)),  # a jump at t_final starts no segment
+    (jaxsim.sine(0.2, 0.5), dict(t_final=0.1), ()),  # smooth: no segment (no longer one per sample)
+    (jaxsim.step(level=1.0, t_step=0.105), dict(t_final=0.3, save_every=10), (0.0, 0.105)),  # between samples
+], ids=["jump at t_final", "sine", "jump between saved samples"])
+def test_summarize_takes_the_segments_of_the_run(reference, options, starts):
+    traj = jaxsim.simulate(P, G, reference, **options)
+    assert traj.segment_starts == starts
+    _same_metrics(jaxsim.summarize(traj), jaxsim.evaluate(P, G, reference, **options))
+
+
+def test_summarize_of_a_traced_reference_finds_the_segments_in_ref():
+    ref = jaxsim.step(level=1.0, t_step=0.2)
+    traj = jax.jit(lambda r: jaxsim.simulate(P, G, r, t_final=0.2))(ref)
+    assert traj.segment_starts is None  # unknown inside jit: found from traj.ref
+    # The jump at the last sample starts no segment there either.
+    assert "seg1_peak" not in jaxsim.summarize(traj) and "seg0_peak" in jaxsim.summarize(traj)
+
+
+def test_a_step_of_size_zero_is_not_judged_unsettled():
+    for ref in (jaxsim.step(level=0.0), jaxsim.step(level=1.0, t_step=5.0)):  # regulation; a step after t_final
+        m = jaxsim.evaluate(P, G, ref, t_final=0.05)
+        assert float(m["rmse"]) == 0.0 and np.isnan(m["seg0_settling_time"]) and np.isnan(m["seg0_overshoot"])
+        assert not bool(m["not_settled"]) and not bool(m["failed"])
+    # A step the run has no time to settle is still unsettled.
+    m = jaxsim.evaluate(P, G, jaxsim.step(level=1.0), t_final=0.05)
+    assert np.isfinite(m["seg0_overshoot"]) and bool(m["not_settled"]) and bool(m["failed"])
+
+
+def test_cli_files_are_strict_json_and_plain_csv(tmp_path):
+    path = tmp_path / "gains.json"
+    write_json(str(path), {"gains": {"kp0": 2.5, "B_hat": float("nan")}, "loss_rad": np.float64("inf")})
+
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    data = json.loads(path.read_text(), parse_constant=refuse)  # NaN / Infinity are not JSON
+    assert data == {"gains": {"kp0": 2.5, "B_hat": None}, "loss_rad": None}
+    gains = _gains(str(path))  # identify --gains reads null B_hat back as NaN (the plant's backlash)
+    assert float(gains.kp[0]) == 2.5 and np.isnan(float(gains.B_hat))
+
+    history = types.SimpleNamespace(loss=np.array([0.25, 0.125]), rmse_mean=np.array([0.5, 0.25]),
+                                    grad_norm=np.array([1.0, np.nan]), n_diverged=np.array([0, 1]),
+                                    wall_time=np.array([0.5, 1.25]))
+    write_history(str(tmp_path / "history.csv"), history)
+    table = np.genfromtxt(tmp_path / "history.csv", delimiter=",", names=True)
+    np.testing.assert_array_equal(table["loss_rad"], [0.25, 0.125])
+    np.testing.assert_array_equal(table["n_diverged"], [0, 1])
+    assert np.isnan(table["grad_norm"][1])
+
+
+@pytest.mark.parametrize("content, match", [
+    ('{"kp0": null}', "kp0 must be a number, got null"),
+    ('{"kp0": "abc"}', 'kp0 must be a number, got "abc"'),
+    ('{"kp0": true}', "kp0 must be a number, got true"),
+    ('{"gains": {"kq0": 1.0}}', "unknown field 'kq0'"),
+])
+def test_identify_gains_file_checks_each_value(tmp_path, content, match):
+    path = tmp_path / "g.json"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=match):
+        _gains(str(path))
+
+
+def test_identify_csv_with_a_byte_order_mark_or_no_rows(tmp_path):
+    text = "t,theta1,theta_p,ref\n0,0,0,1\n0.001,0.1,0.2,1\n"
+    bom = tmp_path / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + text.encode())  # a spreadsheet's UTF-8 export
+    np.testing.assert_array_equal(read_csv(str(bom))["theta_p"], [0.0, 0.2])
+    header = tmp_path / "header.csv"
+    header.write_text(text.splitlines()[0] + "\n")
+    with pytest.raises(ValueError, match="a header row and no data"):
+        read_csv(str(header))
+
+
+def test_sweep_result_where_refuses_a_value_no_row_holds():
+    from jaxsim._sweep_store import SweepResult
+
+    res = SweepResult({"sample": np.arange(2), "controller": np.array(["switched", "drive_only"]),
+                       "rmse": np.array([1.0, 2.0])}, meta={})
+    np.testing.assert_array_equal(res.where(controller="switched"), [True, False])
+    with pytest.raises(ValueError, match="no row has controller = 'swiched'; its values: 'drive_only', 'switched'"):
+        res.where(controller="swiched")
+    with pytest.raises(KeyError, match="no column 'controler'"):
+        res.where(controler="switched")
