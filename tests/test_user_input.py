@@ -97,10 +97,11 @@ def _same_metrics(traj_metrics, streamed):
 
 
 @pytest.mark.parametrize("reference, options, starts", [
-    (jaxsim.step(level=1.0, t_step=0.2), dict(t_final=0.2), (0.0,)),  # a jump at t_final starts no segment
+    # A jump between saved samples (0.105 s, samples every 10 ms) starts its segment at
+    # the jump, as evaluate times it; the jump at t_final = 0.3 s starts none.
+    (jaxsim.steps([0.0, 0.105, 0.3], [1.0, 0.5, 0.0]), dict(t_final=0.3, save_every=10), (0.0, 0.105)),
     (jaxsim.sine(0.2, 0.5), dict(t_final=0.1), ()),  # smooth: no segment (no longer one per sample)
-    (jaxsim.step(level=1.0, t_step=0.105), dict(t_final=0.3, save_every=10), (0.0, 0.105)),  # between samples
-], ids=["jump at t_final", "sine", "jump between saved samples"])
+], ids=["staircase", "sine"])
 def test_summarize_takes_the_segments_of_the_run(reference, options, starts):
     traj = jaxsim.simulate(P, G, reference, **options)
     assert traj.segment_starts == starts
