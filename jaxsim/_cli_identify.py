@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 
 from ._control import CONTROLLERS
@@ -174,11 +175,41 @@ def check_args(args: argparse.Namespace) -> None:
     """Option values that can be judged without reading the data (a ``UsageError`` each)."""
     from .cli import check_int, check_number
 
+    from .cli import UsageError
+
     check_number("--dt", args.dt, "s", positive=True)
     check_int("--max-iter", args.max_iter, 0)
     if args.noise is not None:
         check_number("--noise S_THETA1", args.noise[0], "rad", positive=True)
         check_number("--noise S_THETA_P", args.noise[1], "rad", positive=True)
+    for parse, value in ((_params, args.param), (_temperature, args.jacobian_temperature), (_starts, args.starts)):
+        try:
+            parse(value)
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+
+
+def _temperature(text: str):
+    """--jacobian-temperature: None for 'hard', else a finite number > 0 [rad]."""
+    if text.strip().lower() == "hard":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"--jacobian-temperature must be a number > 0 [rad] or 'hard', got {text!r}")
+    return value
+
+
+def _starts(text):
+    """--starts: None, or {"B": [B1, B2, ...]} [m]."""
+    if not text:
+        return None
+    try:
+        return {"B": [float(s) for s in text.split(",") if s.strip()]}
+    except ValueError:
+        raise ValueError(f"--starts must be comma-separated numbers [m], got {text!r}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -195,20 +226,8 @@ def run(args: argparse.Namespace) -> int:
 
     params0 = _params(args.param)
     gains = _gains(args.gains)
-    if args.jacobian_temperature.strip().lower() == "hard":
-        temperature = None
-    else:
-        try:
-            temperature = float(args.jacobian_temperature)
-        except ValueError:
-            raise ValueError(f"--jacobian-temperature must be a number [rad] or 'hard', got "
-                             f"{args.jacobian_temperature!r}") from None
-    starts = None
-    if args.starts:
-        try:
-            starts = {"B": [float(s) for s in args.starts.split(",") if s.strip()]}
-        except ValueError:
-            raise ValueError(f"--starts must be comma-separated numbers [m], got {args.starts!r}") from None
+    temperature = _temperature(args.jacobian_temperature)
+    starts = _starts(args.starts)
     data = read_csv(args.data)
     prepare_out_dir(args.out)
     measured = measured_trajectory(data["t"], data["theta1"], data["theta_p"], data["ref"])

@@ -1,6 +1,6 @@
 """Mesh torque, the corrected plant vector field, and the plant's energy.
 
-The vector field follows docs/model.md (MODEL.md's corrected model), not the paper's
+The vector field follows docs/model.md (the corrected model), not the paper's
 printed equations; each departure is marked ``erratum N`` and listed in the README.
 All functions are elementwise over the state components, so a state of shape (6, *batch)
 with parameter leaves of shape (*batch) or () integrates a whole batch with the batch on

@@ -4,6 +4,7 @@ Commands:
     simulate    one closed-loop run on the default preset: prints metrics, writes a plot
     sweep       a Monte Carlo / grid sweep from a TOML definition
     tune        tune the PID gains by gradient descent over a batch of backlash sizes
+    identify    estimate the backlash B (and other Params fields) from a measured run (CSV)
 
 The paper reproduction and the other studies are scripts in ``studies/``.
 

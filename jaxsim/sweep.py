@@ -18,7 +18,7 @@ Example::
                     sw.random(["m", "l"], sw.uniform(0.8, 1.2), relative=True)),
         n=64, seed=1, controllers=("switched", "drive_only"))
     res = sw.run_sweep(spec, "out/my_sweep")      # resumable; None until complete
-    res["rmse"], res["failed"], res.to_pandas()
+    res["rmse"], res["failed"]       # numpy columns (res.to_pandas() if pandas is installed)
 
 Command line: ``jaxsim sweep CONFIG.toml --out DIR`` (see ``studies/configs``).
 

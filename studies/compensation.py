@@ -707,12 +707,12 @@ def machine_info() -> dict:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=ROOT / "results" / "compensation", help="tables and figures")
-    p.add_argument("--quick", action="store_true", help="tiny grid (2 backlash values, 2 rows per block, 2 samples)")
+    p.add_argument("--quick", action="store_true", help="tiny grid (3 backlash values, 2 rows per block, 2 samples)")
     p.add_argument("--maps", default=None, help="comma-separated subset of the maps (default: all)")
     p.add_argument("--schemes", default=None,
                    help="comma-separated subset of the compared schemes; 'drive_only' adds drive-only as a scheme "
                         "against itself, a check of the common random numbers (its ratios must be exactly 1)")
-    p.add_argument("--samples", type=int, default=None, help="samples per cell (default 16; 8 in the sensor map)")
+    p.add_argument("--samples", type=int, default=None, help="samples per cell (default 32; 16 in the sensor map; 2 with --quick)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--replot", action="store_true",
                    help="redraw the figures and summary.md from the <map>.csv already in --out (no simulation)")

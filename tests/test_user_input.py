@@ -182,3 +182,19 @@ def test_sweep_result_where_refuses_a_value_no_row_holds():
         res.where(controller="swiched")
     with pytest.raises(KeyError, match="no column 'controler'"):
         res.where(controler="switched")
+
+
+@pytest.mark.parametrize("option, match", [
+    (["--jacobian-temperature", "foo"], "--jacobian-temperature must be a number > 0 \\[rad\\] or 'hard', got 'foo'"),
+    (["--jacobian-temperature", "-1"], "--jacobian-temperature must be a number > 0 \\[rad\\] or 'hard', got '-1'"),
+    (["--starts", "abc"], "--starts must be comma-separated numbers \\[m\\], got 'abc'"),
+    (["--param", "B=abc"], "--param 'B=abc': 'abc' is not a number"),
+])
+def test_identify_option_values_are_usage_errors(tmp_path, capsys, option, match):
+    """Exit 2 (a bad option value), before the data file is read (it does not exist here)."""
+    import re
+
+    from jaxsim import cli
+
+    assert cli.main(["identify", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "out"), *option]) == 2
+    assert re.fullmatch(f"jaxsim identify: error: {match}\n", capsys.readouterr().err)
