@@ -173,9 +173,7 @@ def plot_fit(result, measured):
 
 def check_args(args: argparse.Namespace) -> None:
     """Option values that can be judged without reading the data (a ``UsageError`` each)."""
-    from .cli import check_int, check_number
-
-    from .cli import UsageError
+    from .cli import UsageError, check_int, check_number
 
     check_number("--dt", args.dt, "s", positive=True)
     check_int("--max-iter", args.max_iter, 0)

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._adjoint import ADJOINT_METRICS, AdjointObserver, unsupported
-from ._metrics import STEP_FIELDS, _is_traced
+from ._metrics import STEP_FIELDS, _is_traced, check_segment_starts
 from ._modes import GAP
 from ._signals import paper_reference
 from ._simulate import Sample, prepare, run
@@ -639,8 +639,7 @@ def evaluate(
     if segment_starts is None:
         segment_starts = reference_segments(reference, setup.t_final)
     starts = tuple(float(s) for s in segment_starts)
-    if not (np.all(np.isfinite(starts)) and np.all(np.diff(starts) > 0)):
-        raise ValueError(f"segment_starts [s] must be finite and strictly increasing, got {list(starts)}")
+    check_segment_starts(starts)
     names = metric_names(len(starts))
     if metrics is not None:
         unknown = [m for m in metrics if m not in names]

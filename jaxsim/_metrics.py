@@ -534,10 +534,7 @@ def segment_stepinfo(
     if starts.ndim != 1:
         raise ValueError("segment_stepinfo: segment_starts [s] must be one-dimensional")
     if not _is_traced(starts):
-        sn = np.asarray(starts, dtype=float)
-        if not (np.all(np.isfinite(sn)) and np.all(np.diff(sn) > 0)):
-            raise ValueError(f"segment_stepinfo: segment_starts [s] must be finite and strictly increasing, "
-                             f"got {tuple(sn.tolist())}")
+        check_segment_starts(starts, "segment_stepinfo: ")
     ends = jnp.concatenate([starts[1:], jnp.full((1,), jnp.inf, dtype)])
     st = jnp.asarray(settling_threshold, dtype)
     limits = _limits(rise_limits, dtype)
@@ -558,6 +555,14 @@ def segment_stepinfo(
         return _stepinfo_masked(t - start, y, mask, y[first], level, st, limits, bool(interpolate))
 
     return jax.vmap(one)(starts, ends)
+
+
+def check_segment_starts(starts, prefix: str = "") -> None:
+    """A ValueError (its message led by ``prefix``) unless the concrete segment start
+    times [s] are finite and strictly increasing."""
+    sn = np.asarray(starts, dtype=float)
+    if not (np.all(np.isfinite(sn)) and np.all(np.diff(sn) > 0)):
+        raise ValueError(f"{prefix}segment_starts [s] must be finite and strictly increasing, got {tuple(sn.tolist())}")
 
 
 def segment_starts_from_ref(t, ref, *, atol=0.0):
