@@ -115,11 +115,14 @@ def _lists_as_arrays(params, gains):
     return (as_arrays(params, lp) if lp else params), (as_arrays(gains, lg) if lg else gains)
 
 
-def _any_set(*values, ignore_nan=False) -> bool:
-    """Whether any of the (possibly batched) values is nonzero (NaN-free when asked), or traced."""
+def _any_set(*values, ignore_nan=False, traced=True) -> bool:
+    """Whether any of the (possibly batched) values is nonzero (NaN-free when asked), or
+    traced (``traced``: what a traced value counts as)."""
     for v in values:
         if isinstance(v, jax.core.Tracer):
-            return True
+            if traced:
+                return True
+            continue
         a = np.asarray(v, dtype=float)
         if ignore_nan:
             if (~np.isnan(a)).any():
@@ -127,6 +130,38 @@ def _any_set(*values, ignore_nan=False) -> bool:
         elif (a != 0).any():
             return True
     return False
+
+
+def static_features(params, gains) -> tuple[bool, bool]:
+    """``(friction, b_hat)``: whether the loop needs friction and the controller's own
+    backlash estimate for these params and gains (True for traced values: they may).
+
+    A caller that traces values it has seen concretely (a sweep's chunk function, a tuning
+    loss) computes these on the concrete values and passes them as ``_features``: otherwise
+    the traced program computes friction torques of zero and a second mode estimate, which
+    cost the forward run 1.3-1.6x (measured, 2-core AMD EPYC, float64, 2 s: 102 against
+    161 ms at 4096 runs, 8.7 against 11.3 ms at 256; the same bits).
+    """
+    return _friction_set(params), _any_set(gains.B_hat, ignore_nan=True)
+
+
+def _friction_set(params, traced=True) -> bool:
+    return _any_set(params.b1, params.bp, params.Tc1, params.Tcp, traced=traced)
+
+
+def _known_features(features, params, gains) -> tuple[bool, bool]:
+    """``static_features`` where the values are traced, the switches ``features`` (those of
+    the concrete values behind them) turn off: an off switch that concrete values here need
+    is a caller's error."""
+    friction, b_hat = static_features(params, gains)
+    known_friction, known_b_hat = (bool(f) for f in features)
+    needed = (("friction (b1, bp, Tc1, Tcp)", known_friction, _friction_set(params, traced=False)),
+              ("the controller's backlash estimate (B_hat)", known_b_hat,
+               _any_set(gains.B_hat, ignore_nan=True, traced=False)))
+    for name, known, here in needed:
+        if here and not known:
+            raise ValueError(f"_features leaves {name} off, but these params and gains set it")
+    return friction and known_friction, b_hat and known_b_hat
 
 
 def _check_samples(name, signal, n_steps, dt):
@@ -247,6 +282,7 @@ def simulate(
     sensor: Optional[Sensor] = None,
     anti_windup: str = "clamp",
     _drive_only: Any = None,
+    _features: Optional[tuple] = None,
 ) -> Trajectory:
     """Simulate the closed loop: hybrid plant + switched (or drive-only) PID.
 
@@ -300,6 +336,9 @@ def simulate(
             controller's compiled program, so that one compile serves both (the same
             operations; equal to rounding, since XLA may contract a multiply-add
             differently in another program).
+        _features: internal (sweeps, tuning losses): ``static_features`` of the concrete
+            values behind traced params and gains, so that a traced call skips what they
+            leave off.
 
     Friction is included when any of the ``Params`` friction fields is nonzero (or
     traced); with all of them 0 (the preset) the loop skips it.
@@ -318,7 +357,7 @@ def simulate(
                     contact_law=contact_law, controller_period=controller_period, checkpoint=checkpoint,
                     divergence_threshold=divergence_threshold, mode_temperature=mode_temperature,
                     devices=devices, lane_block=lane_block, disturbance=disturbance, sensor=sensor,
-                    anti_windup=anti_windup, _drive_only=_drive_only)
+                    anti_windup=anti_windup, _drive_only=_drive_only, _features=_features)
     traj = run(setup, TrajectoryObserver(buffered=not checkpoint))
     return dataclasses.replace(traj, segment_starts=_known_segments(reference, setup.t_final))
 
@@ -367,7 +406,7 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
             x0=None, controller_state0=None, method="rk4", save_every=1, contact_law="linear",
             controller_period=None, checkpoint=False, divergence_threshold=1e6, mode_temperature=None,
             devices=None, lane_block=None, disturbance=None, sensor=None, anti_windup="clamp",
-            _drive_only=None) -> Setup:
+            _drive_only=None, _features=None) -> Setup:
     """Validate ``simulate``'s arguments (before any tracing) and canonicalise them."""
     if _drive_only is not None:
         if controller != "switched" or mode_temperature is not None:
@@ -388,11 +427,14 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
     )
     # Static switches, decided on the concrete values: features that are off everywhere
     # cost nothing in the compiled loop (and leave the preset's numbers bit for bit).
-    friction = _any_set(params.b1, params.bp, params.Tc1, params.Tcp)
+    if _features is None:
+        friction, uses_b_hat = static_features(params, gains)
+    else:
+        friction, uses_b_hat = _known_features(_features, params, gains)
     noisy, quantised = sensor.flags() if sensor is not None else (False, False)
     # The controller estimates its mode itself when it measures through a sensor or
     # assumes its own backlash; otherwise its mode is the plant's, computed once.
-    estimates = sensor is not None or _any_set(gains.B_hat, ignore_nan=True)
+    estimates = sensor is not None or uses_b_hat
     dtype = jnp.result_type(*jax.tree_util.tree_leaves(params))
     # One dtype, strongly typed: Python floats or weakly typed leaves would otherwise change
     # the trace signature and recompile.

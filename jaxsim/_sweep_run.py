@@ -108,6 +108,7 @@ class _Static:
     starts: tuple[float, ...]
     trajectories_every: int | None
     anti_windup: str = "clamp"
+    features: tuple[bool, bool] = (True, True)  # simulate's _features: (friction, B_hat), of the whole table
 
 
 # The controllers that share one compiled chunk: the drive-only PID runs inside the
@@ -119,12 +120,26 @@ class _Static:
 _SHARED = ("switched", "drive_only")
 
 
-def _static(spec: Sweep, controller: str, trajectories_every: int | None) -> _Static:
+def _static(spec: Sweep, controller: str, trajectories_every: int | None, table: Mapping[str, np.ndarray]) -> _Static:
     program = "switched" if controller in _SHARED else controller
     return _Static(program, float(spec.t_final), float(spec.dt), spec.method, spec.contact_law,
                    None if spec.controller_period is None else float(spec.controller_period),
                    float(spec.divergence_threshold), int(spec.metrics_every), float(spec.settling_threshold),
-                   segment_starts(spec), trajectories_every, spec.anti_windup)
+                   segment_starts(spec), trajectories_every, spec.anti_windup, _features(spec, table))
+
+
+def _features(spec: Sweep, table: Mapping[str, np.ndarray]) -> tuple[bool, bool]:
+    """(friction, B_hat): whether any row of the sweep has friction or a controller backlash
+    estimate. The chunk function traces every value, so without this it would compute
+    friction torques of zero and a second mode estimate in every run (the forward run
+    1.3-1.6x slower; ``jaxsim._simulate.static_features``). Decided on the whole table, so
+    every chunk and shard runs one program."""
+    from ._sweep_spec import base_values
+
+    base = base_values(spec)
+    column = lambda f: np.asarray(table[f] if f in table else base[f], dtype=float)
+    friction = any(np.any(column(f) != 0) for f in ("b1", "bp", "Tc1", "Tcp"))
+    return bool(friction), bool(np.any(~np.isnan(column("B_hat"))))
 
 
 def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, drive_only, st: _Static, devices: tuple):
@@ -163,7 +178,7 @@ def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, drive_o
         controller_period=st.controller_period, divergence_threshold=st.divergence_threshold,
         # x0 carries the batch axis, so the runs are batched even if only gains vary.
         x0=jnp.zeros((b, 6), dtype), devices=devices, disturbance=disturbance, sensor=sensor,
-        anti_windup=st.anti_windup, _drive_only=drive_only,
+        anti_windup=st.anti_windup, _drive_only=drive_only, _features=st.features,
     )
     raw, finalize = evaluate(params, gains, reference, segment_starts=st.starts,
                              settling_threshold=st.settling_threshold, save_every=st.metrics_every, _raw=True,
@@ -250,7 +265,7 @@ def compute_chunk(spec: Sweep, table: Mapping[str, np.ndarray], start: int, stop
         sensor = Sensor(**{f: jnp.asarray(table[f][rows] if f in fields else np.full(padded, base[f]), dtype)
                            for f in SENSOR_FIELDS[:-1]},
                         seed=jnp.asarray(row_seeds(spec, "sensor", point, draw)))
-    fn = _compiled(_static(spec, controller, trajectories_every), devices)
+    fn = _compiled(_static(spec, controller, trajectories_every, table), devices)
     drive_only = jnp.asarray(controller == "drive_only") if controller in _SHARED else None
     raw, finalize, trajectories = fn(cols, base_p, base_g, reference, disturbance, sensor, drive_only)
     out = {k: np.asarray(a)[:n] for k, a in {**finalize.on_host(raw), **trajectories}.items()}

@@ -56,7 +56,7 @@ from ._params import Gains, Params
 from ._signals import paper_reference
 from ._adjoint import ADJOINT_METRICS
 from ._evaluate import adjoint_unsupported, evaluate
-from ._simulate import DEFAULT_T_FINAL, Trajectory, simulate
+from ._simulate import DEFAULT_T_FINAL, Trajectory, _friction_set, simulate
 from ._summary import summarize
 
 __all__ = [
@@ -435,22 +435,32 @@ def make_loss(
         raise ValueError("switch_times=True is a term of the adjoint: it needs gradient='auto' or 'adjoint' and a "
                          "loss of RMSE alone (overshoot_weight, effort_weight and voltage_weight 0)")
 
+    # Friction is decided on the plants the loss is built with: a jitted caller passes them
+    # traced, and a traced program would otherwise compute friction torques of zero (the
+    # forward run 1.3-1.6x slower; jaxsim._simulate.static_features). Plants passed later
+    # that have friction where these have none: a ValueError when concrete, NaN when traced.
+    friction = _friction_set(params)
+    run_options = dict(sim_kwargs, _features=(friction, True))
+
     def metrics_of(params, gains, use):
         if use == "auto":
-            why = adjoint_unsupported(params, gains, reference, **sim_kwargs) if rmse_only else "a penalty term"
+            why = adjoint_unsupported(params, gains, reference, **run_options) if rmse_only else "a penalty term"
             if why is not None and switch_times:
                 raise ValueError(f"switch_times=True needs the adjoint, which does not cover {why}")
             use = "adjoint" if why is None else "autodiff"
         if use == "adjoint":
             return evaluate(params, gains, reference, metrics=ADJOINT_METRICS, gradient="adjoint",
-                            switch_times=switch_times, **sim_kwargs)
-        return evaluate(params, gains, reference, **stream, **sim_kwargs)
+                            switch_times=switch_times, **run_options)
+        return evaluate(params, gains, reference, **stream, **run_options)
 
     def build(use):
         def loss(arg, params=params):
             gains = gain_map.to_gains(arg) if gain_map is not None else arg
             terms = per_plant_loss(metrics_of(params, gains, use), horizon=horizon, **penalties)
             value = _aggregate(terms.loss, risk, cvar_alpha)
+            if not friction:  # the runs left friction out: plants with friction get NaN, not a wrong loss
+                has = sum(jnp.any(jnp.asarray(getattr(params, f)) != 0) for f in ("b1", "bp", "Tc1", "Tcp"))
+                value = jnp.where(has > 0, jnp.nan, value)
             if plants is not None:
                 m = mode_margins(plants, gains)
                 pen = margin_penalty(m, min_phase_margin, max_sensitivity)

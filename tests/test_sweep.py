@@ -375,8 +375,9 @@ def test_both_controllers_share_one_compiled_chunk(plain):
     from jaxsim import _sweep_run
 
     res, _ = plain
-    assert {_sweep_run._static(SPEC, c, None) for c in SPEC.controllers} == {_sweep_run._static(SPEC, "switched", None)}
     table = sw.sample_table(SPEC)
+    static = {_sweep_run._static(SPEC, c, None, table) for c in SPEC.controllers}
+    assert static == {_sweep_run._static(SPEC, "switched", None, table)}
     rows = np.flatnonzero(res["controller"] == "drive_only")[16:32]  # B = 1 mm
     p = Params.default(**{k: jax.numpy.asarray(table[k][rows]) for k in ("B", "m", "l", "K1d", "K2d")})
     direct = jaxsim.evaluate(p, Gains.default(), paper_reference(t_reverse=1.0), t_final=2.0, controller="drive_only")

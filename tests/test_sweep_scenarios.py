@@ -107,3 +107,25 @@ def test_bad_scenarios_are_refused(change, match):
     doc = {k: v for k, v in {**DOC, **change}.items() if v is not None}
     with pytest.raises(ValueError, match=match):
         sw.sample_table(sw.from_toml_dict(doc))
+
+
+def test_friction_rows_and_the_programs_static_switches():
+    """The chunk program traces every value, so the sweep decides friction and B_hat on its
+    table: a friction grid runs with friction (rows equal direct runs with it), a sweep
+    without either leaves both out of the program (no friction torque, one mode estimate)."""
+    from jaxsim._sweep_run import _features
+
+    doc = {"name": "friction", "controllers": ["switched"], "seed": 0,
+           "simulation": {"t_final": 0.4}, "reference": {"kind": "step", "level": 1.0},
+           "grid": [{"field": "Tc1", "values": [0.0, 0.05]}]}
+    spec = sw.from_toml_dict(doc)
+    table = sw.sample_table(spec)
+    assert _features(spec, table) == (True, False)
+    res = sw.run_sweep(spec, progress=False)
+    p = dataclasses.replace(jaxsim.Params.default(), Tc1=jnp.asarray(res["Tc1"]))
+    want = jaxsim.evaluate(p, jaxsim.Gains.default(), jaxsim.step(1.0), t_final=0.4, metrics=["rmse", "energy_d"])
+    for k, v in want.items():
+        np.testing.assert_allclose(res[k], np.asarray(v), rtol=1e-9, atol=1e-12, err_msg=k)
+    assert res["rmse"][0] != res["rmse"][1]  # friction changed the run
+    plain = sw.from_toml_dict(dict(doc, grid=[{"field": "B", "values": [1e-4, 2e-4]}]))
+    assert _features(plain, sw.sample_table(plain)) == (False, False)

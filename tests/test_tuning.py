@@ -235,6 +235,32 @@ def test_loss_does_not_retrace_for_new_plants():
                                rtol=1e-12)
 
 
+
+def test_traced_plants_skip_friction_they_do_not_have():
+    """Friction is decided on the plants the loss is built with: the jitted loss, plants
+    traced, has no friction torque (no tanh in its program) and equals the eager loss;
+    plants with friction given later are refused (concrete) or give NaN (traced); a loss
+    built on plants with friction runs it."""
+    gmap = tuning.make_gain_map(G, "all", "log")
+    p1 = dataclasses.replace(P, B=jnp.asarray([5e-5, 2e-4]))
+    theta = jnp.full((9,), 0.1, dtype=jnp.float64)
+    for gradient in ("autodiff", "adjoint"):
+        loss = tuning.make_loss(p1, gain_map=gmap, t_final=0.2, gradient=gradient)
+        f = jax.jit(lambda th, pl: loss(th, pl)[0])
+        assert "tanh" not in f.lower(theta, p1).as_text()
+        np.testing.assert_allclose(float(f(theta, p1)), float(loss(theta, p1)[0]), rtol=1e-12)
+        rough = dataclasses.replace(p1, Tc1=jnp.asarray(0.05))
+        assert np.isnan(float(f(theta, rough)))
+        with pytest.raises(ValueError, match="friction"):
+            loss(theta, rough)
+        loss_f = tuning.make_loss(rough, gain_map=gmap, t_final=0.2, gradient=gradient)
+        g = jax.jit(lambda th, pl: loss_f(th, pl)[0])
+        assert "tanh" in g.lower(theta, rough).as_text()
+        direct = simulate(rough, gmap.to_gains(theta), t_final=0.2)
+        np.testing.assert_allclose(float(g(theta, rough)),
+                                   float(jnp.mean(jaxsim.rmse_arrays(direct.x[..., 0], direct.ref))), rtol=1e-12)
+
+
 # --- the optimiser loops --------------------------------------------------------------------
 
 SHORT = dict(t_final=1.0)
