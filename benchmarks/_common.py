@@ -301,6 +301,15 @@ def compile_and_time(fn: Callable, *args: Any, repeats: int = 5, warmup: int = 1
 # --------------------------------------------------------------------------------------
 
 
+PRESET_FEATURES = (False, False)
+"""The workload's static switches (``jaxsim._simulate.static_features``: no friction, no
+controller backlash estimate), passed as ``simulate(_features=...)`` by the functions
+below: they take params and gains as jit arguments, and traced values would otherwise
+keep friction (torques of zero) and a second mode estimate in the program, which an
+eager ``simulate`` of the preset leaves out (the forward run 1.3-1.6x slower). Results
+files whose recorded commit predates this constant measured that traced program."""
+
+
 def default_scenario(batch: int, dtype: str = "float64") -> tuple[Params, Gains]:
     """The benchmarks' workload: the default preset under a gain sweep of size ``batch``.
 
@@ -333,9 +342,10 @@ def forward_fn(simulate_fn: Callable | None = None, *, t_final: float = T_FINAL,
     from jaxsim import rmse_arrays, simulate
 
     sim = simulate if simulate_fn is None else simulate_fn
+    extra = {"_features": PRESET_FEATURES} if simulate_fn is None else {}
 
     def f(params, gains):
-        traj = sim(params, gains, t_final=t_final, dt=dt, save_every=save_every, checkpoint=checkpoint)
+        traj = sim(params, gains, t_final=t_final, dt=dt, save_every=save_every, checkpoint=checkpoint, **extra)
         return rmse_arrays(traj.x[..., 0], traj.ref)
 
     return f
@@ -363,7 +373,7 @@ def adjoint_value_and_grad_fn(*, t_final: float = T_FINAL, dt: float = DT, save_
 
     def f(params, gains):
         rmse = evaluate(params, gains, metrics=["rmse"], gradient="adjoint", t_final=t_final, dt=dt,
-                        save_every=save_every)["rmse"]
+                        save_every=save_every, _features=PRESET_FEATURES)["rmse"]
         return jnp.mean(rmse)
 
     return lambda params, gains: jax.value_and_grad(f, argnums=1)(params, gains)

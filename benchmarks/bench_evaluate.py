@@ -125,13 +125,14 @@ def main(argv=None) -> dict:
         compiled[label], lower_s, compile_s = C.lower_and_compile(fn, params, gains)
         rows.append({"path": label, "batch": b, "steps": n, "compile_s": compile_s, "lower_s": lower_s})
 
+    run = dict(t_final=tf, dt=C.DT, _features=C.PRESET_FEATURES)  # the eager preset's program (C.PRESET_FEATURES)
     add("simulate, final state only",
-        lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=n).x[..., -1, 0])
-    add("evaluate, every metric", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT))
-    add("evaluate, rmse only", lambda p, g: jaxsim.evaluate(p, g, ref, t_final=tf, dt=C.DT, metrics=["rmse"]))
-    add("simulate, save_every=1", lambda p, g: jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1).x)
+        lambda p, g: jaxsim.simulate(p, g, ref, **run, save_every=n).x[..., -1, 0])
+    add("evaluate, every metric", lambda p, g: jaxsim.evaluate(p, g, ref, **run))
+    add("evaluate, rmse only", lambda p, g: jaxsim.evaluate(p, g, ref, **run, metrics=["rmse"]))
+    add("simulate, save_every=1", lambda p, g: jaxsim.simulate(p, g, ref, **run, save_every=1).x)
     add("simulate save_every=1 + summarize",
-        lambda p, g: jaxsim.summarize(jaxsim.simulate(p, g, ref, t_final=tf, dt=C.DT, save_every=1), segs))
+        lambda p, g: jaxsim.summarize(jaxsim.simulate(p, g, ref, **run, save_every=1), segs))
     C.say(f"timing the {len(rows)} paths in alternation, {cfg['repeats']} rounds ...")
     timed = C.time_interleaved({k: (lambda c=c: c(params, gains)) for k, c in compiled.items()}, cfg["repeats"])
     for r in rows:
