@@ -308,7 +308,16 @@ def _field_vjp(ctx, z, r, P, G, v, aux: _Inputs, r3_extra=None):
         v_a_cmd = jnp.where(gap, kp[1] * e + ki[1] * q + kd[1] * derivative, zero)
         inside_a = (v_a_cmd > -P.V_max_a) & (v_a_cmd < P.V_max_a)
         p1 = jnp.where(gap & inside_a, d, zero)
-        pid_bar = jnp.stack([p0, p1, p2])
+        # The PID cotangents are materialised (one kernel per stage): every row of the
+        # stacked z_bar and of the gains' rows reads them, and XLA's elementwise fusion
+        # would otherwise recompute their chain (the modes, both PID commands, the
+        # saturation tests) inside each of those rows. Measured (2-core AMD EPYC, float64,
+        # 2 s, alternating processes): value-and-gradient 481-490 ms against 538-553 ms at
+        # batch 4096, 28.9-31.2 against 34.2-34.5 ms at 256, 38-39 against 43-44 ms at 16
+        # over 8 s. The same barrier on the modes, the drive command or the mesh torque's
+        # cotangent did not help.
+        pid_bar = jax.lax.optimization_barrier(jnp.stack([p0, p1, p2]))
+        p0, p1, p2 = pid_bar
         kpe = kp[0] * p0 + kp[1] * p1 + kp[2] * p2
         kiq = ki[0] * p0 + ki[1] * p1 + ki[2] * p2
         kdd = kd[0] * p0 + kd[1] * p1 + kd[2] * p2
