@@ -160,7 +160,9 @@ def _known_features(features, params, gains) -> tuple[bool, bool]:
                _any_set(gains.B_hat, ignore_nan=True, traced=False)))
     for name, known, here in needed:
         if here and not known:
-            raise ValueError(f"_features leaves {name} off, but these params and gains set it")
+            raise ValueError(f"{name} was left out of this run, decided on other values (the plants a tuning loss "
+                             "was built with, a sweep's table), but these params and gains set it: build the loss "
+                             "on plants that have it")
     return friction and known_friction, b_hat and known_b_hat
 
 
