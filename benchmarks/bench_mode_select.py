@@ -59,7 +59,8 @@ def compiled_for(variant, batch, dtype, t_final):
     n = round(t_final / C.DT)
 
     def run(params, gains):
-        return jaxsim.simulate(params, gains, t_final=t_final, dt=C.DT, save_every=n).x[..., -1, 0]
+        return jaxsim.simulate(params, gains, t_final=t_final, dt=C.DT, save_every=n,
+                               _features=C.PRESET_FEATURES).x[..., -1, 0]
 
     with mock.patch.object(_plant, "select_mode", variant), mock.patch.object(_control, "select_mode", variant):
         jax.clear_caches()

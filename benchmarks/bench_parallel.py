@@ -53,7 +53,8 @@ def measure(cfg: dict, what: str) -> dict:
         n = round(t_final / C.DT)
 
         def f(params, gains):
-            return jaxsim.simulate(params, gains, t_final=t_final, dt=C.DT, save_every=n, **options).x[..., -1, 0]
+            return jaxsim.simulate(params, gains, t_final=t_final, dt=C.DT, save_every=n,
+                                   _features=C.PRESET_FEATURES, **options).x[..., -1, 0]
 
         r = C.compile_and_time(f, params, gains, repeats=cfg["repeats"])
         out = np.asarray(r.pop("compiled")(params, gains))
@@ -77,7 +78,8 @@ def measure(cfg: dict, what: str) -> dict:
         # One unbatched run: the default path and one device (the same path: no lanes).
         p, g = jaxsim.Params.default(), jaxsim.Gains.default()
         for label, opts in (("unbatched, default", {}), ("unbatched, one device", {"devices": one})):
-            r = C.compile_and_time(lambda p, g, o=opts: jaxsim.simulate(p, g, t_final=tf, dt=C.DT, **o).x,
+            r = C.compile_and_time(lambda p, g, o=opts: jaxsim.simulate(p, g, t_final=tf, dt=C.DT,
+                                                                        _features=C.PRESET_FEATURES, **o).x,
                                    p, g, repeats=cfg["repeats"])
             rows.append({"config": label, "run_s": r["min_s"], "compile_s": r["compile_s"]})
         return {"rows": rows}

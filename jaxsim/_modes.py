@@ -49,10 +49,12 @@ def select_mode(p, if_positive, if_gap, if_negative):
     Nested ``jnp.where`` (two elementwise selects): benchmarks/bench_mode_select.py times
     the whole 20 s default scenario with each construct in this one place (batch 1024 and
     4096, float64 and float32). ``lax.select_n`` on the integer mode compiles to as many
-    kernels (86 and 113) and runs within the machine's noise of it (0.83-1.16x in two runs
-    on a 2-core AMD EPYC, either side of 1); ``jnp.select`` always adds kernels (103 and
-    130: it lowers to an argmax over the stacked conditions, then ``select_n``) and ran
-    1.0-1.58x slower (1.17x or more in 6 of the 8 cases).
+    kernels (82 and 109 on the preset's program, without friction) and runs within the
+    machine's noise of it (0.96-1.32x in the run of 2026-12-21 18:10, 0.83-1.16x in two
+    earlier runs with the friction terms, on a 2-core AMD EPYC, either side of 1);
+    ``jnp.select`` always adds kernels (84 and 111; 103 and 130 with the friction terms: it
+    lowers to an argmax over the stacked conditions, then ``select_n``) and ran 1.09-1.53x
+    slower (1.0-1.58x before).
     """
     return jnp.where(p == POSITIVE_CONTACT, if_positive, jnp.where(p == NEGATIVE_CONTACT, if_negative, if_gap))
 
