@@ -132,6 +132,10 @@ def _any_set(*values, ignore_nan=False, traced=True) -> bool:
     return False
 
 
+FRICTION_FIELDS = ("b1", "bp", "Tc1", "Tcp")
+"""The ``Params`` fields whose nonzero values switch friction on in the loop."""
+
+
 def static_features(params, gains) -> tuple[bool, bool]:
     """``(friction, b_hat)``: whether the loop needs friction and the controller's own
     backlash estimate for these params and gains (True for traced values: they may).
@@ -146,7 +150,7 @@ def static_features(params, gains) -> tuple[bool, bool]:
 
 
 def _friction_set(params, traced=True) -> bool:
-    return _any_set(params.b1, params.bp, params.Tc1, params.Tcp, traced=traced)
+    return _any_set(*(getattr(params, f) for f in FRICTION_FIELDS), traced=traced)
 
 
 def _known_features(features, params, gains) -> tuple[bool, bool]:

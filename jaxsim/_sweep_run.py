@@ -134,12 +134,12 @@ def _features(spec: Sweep, table: Mapping[str, np.ndarray]) -> tuple[bool, bool]
     friction torques of zero and a second mode estimate in every run (the forward run
     1.3-1.6x slower; ``jaxsim._simulate.static_features``). Decided on the whole table, so
     every chunk and shard runs one program."""
+    from ._simulate import FRICTION_FIELDS, _any_set
     from ._sweep_spec import base_values
 
     base = base_values(spec)
     column = lambda f: np.asarray(table[f] if f in table else base[f], dtype=float)
-    friction = any(np.any(column(f) != 0) for f in ("b1", "bp", "Tc1", "Tcp"))
-    return bool(friction), bool(np.any(~np.isnan(column("B_hat"))))
+    return _any_set(*map(column, FRICTION_FIELDS)), _any_set(column("B_hat"), ignore_nan=True)
 
 
 def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, drive_only, st: _Static, devices: tuple):

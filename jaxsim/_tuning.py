@@ -56,7 +56,7 @@ from ._params import Gains, Params
 from ._signals import paper_reference
 from ._adjoint import ADJOINT_METRICS
 from ._evaluate import adjoint_unsupported, evaluate
-from ._simulate import DEFAULT_T_FINAL, Trajectory, _friction_set, simulate
+from ._simulate import DEFAULT_T_FINAL, FRICTION_FIELDS, Trajectory, _friction_set, simulate
 from ._summary import summarize
 
 __all__ = [
@@ -459,7 +459,7 @@ def make_loss(
             terms = per_plant_loss(metrics_of(params, gains, use), horizon=horizon, **penalties)
             value = _aggregate(terms.loss, risk, cvar_alpha)
             if not friction:  # the runs left friction out: plants with friction get NaN, not a wrong loss
-                has = sum(jnp.any(jnp.asarray(getattr(params, f)) != 0) for f in ("b1", "bp", "Tc1", "Tcp"))
+                has = sum(jnp.any(jnp.asarray(getattr(params, f)) != 0) for f in FRICTION_FIELDS)
                 value = jnp.where(has > 0, jnp.nan, value)
             if plants is not None:
                 m = mode_margins(plants, gains)
