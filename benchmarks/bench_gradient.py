@@ -35,8 +35,8 @@ import jax
 from bench_roofline import loop_kernels
 
 FULL = dict(time_batches=[256, 1024], t_final=C.T_FINAL, memory_horizons=[1.0, 5.0, 20.0], memory_batches=[64, 4096],
-            repeats=3, kinds=["forward", "grad, adjoint", "grad, no checkpoint", "grad, checkpoint"])
-SMOKE = dict(time_batches=[2], t_final=0.02, memory_horizons=[0.02], memory_batches=[], repeats=1,
+            repeats=3, fast_repeats=9, kinds=["forward", "grad, adjoint", "grad, no checkpoint", "grad, checkpoint"])
+SMOKE = dict(time_batches=[2], t_final=0.02, memory_horizons=[0.02], memory_batches=[], repeats=1, fast_repeats=1,
              kinds=["forward", "grad, adjoint", "grad, checkpoint"])
 
 
@@ -110,26 +110,37 @@ def streamed(args) -> dict:
             compiled[kind], lower_s, xla_s = C.lower_and_compile(f, *a)
             compile_s[kind] = lower_s + xla_s  # lowering and compiling, as the table says
             args_of[kind] = a
+        # Two alternations, each with the forward run in it: the forward run and the adjoint
+        # kinds, then the forward run and JAX's own derivatives. In one alternation at 4096
+        # lanes JAX's kinds (2.6-2.8 s each) made a round 9 s, so the adjoint's ratio rested
+        # on 3 rounds; on its own the fast group takes as many rounds as budget_s buys.
         # Short rows take more rounds (about budget_s of timing each): their minima are
         # milliseconds, which one busy moment of the machine moves.
-        timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats,
-                                   budget_s=cfg["budget_s"])
-        fwd, fwd_cpu, fwd_med = (timed["forward"][k] for k in ("min_s", "cpu_s", "median_s"))
-        for kind in cfg["kinds"]:
-            r = timed[kind]
-            rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
-                         "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd,
-                         "median_over_forward": r["median_s"] / fwd_med, "rounds": r["repeats"],
-                         "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd_cpu,
-                         "compile_s": compile_s[kind], **_memory(compiled[kind])})
-            C.say(rows[-1])
+        fast = [k for k in cfg["kinds"] if k == "forward" or k.startswith("reverse, adjoint")]
+        groups = [fast, ["forward"] + [k for k in cfg["kinds"] if k not in fast]]
+        for group in groups:
+            if len(group) < 2:
+                continue
+            timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in group}, repeats,
+                                       budget_s=cfg["budget_s"])
+            fwd, fwd_cpu, fwd_med = (timed["forward"][k] for k in ("min_s", "cpu_s", "median_s"))
+            for kind in group[1:] if group is not fast else group:
+                r = timed[kind]
+                rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
+                             "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd,
+                             "median_over_forward": r["median_s"] / fwd_med, "rounds": r["repeats"],
+                             "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd_cpu,
+                             "compile_s": compile_s[kind], **_memory(compiled[kind])})
+                C.say(rows[-1])
         compiled.clear()
     md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
           "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
           "float64, dt = 1 ms. reverse, adjoint: the hand-written adjoint (`gradient=\"adjoint\"`, the tuners' "
           "default); + switch times: the same with the mesh switches' saltation term (`switch_times=True`); "
           "reverse / reverse, checkpoint / forward mode: JAX's own derivatives. Every kind of a batch and horizon is "
-          "compiled first, then all are timed in alternation, round after round. run_s: the fastest round (wall); "
+          "compiled first, then timed in alternation, round after round, in two groups: the forward run with the "
+          "adjoint's kinds, then the forward run again with JAX's derivatives; each ratio is over the forward run of "
+          "its own group (the forward row is the first group's). run_s: the fastest round (wall); "
           "median_s: the median; rounds: how many (more where a round is short, about 10 s of timing in all); "
           "cpu_s: the fastest round's process CPU time; "
           "over_forward: run time over the forward run's at the same batch and horizon (median_over_forward: the "
@@ -183,23 +194,35 @@ def main(argv=None) -> dict:
             else:
                 runnable[kind] = lambda c=compiled: c(params, gains)
             rows.append(row)
-        timed = C.time_interleaved(runnable, repeats)
+        # As in streamed(): the forward run and the adjoint in one alternation (fast_repeats
+        # rounds), the forward run and JAX's reverse modes in another; each ratio over the
+        # forward run of its own alternation.
+        fast = [k for k in runnable if k == "forward" or "adjoint" in k]
+        slow = ["forward"] + [k for k in runnable if k not in fast]
+        timed = C.time_interleaved({k: runnable[k] for k in fast}, max(repeats, cfg["fast_repeats"]))
+        forward_of = {k: timed["forward"]["min_s"] for k in fast}
+        if len(slow) > 1:
+            timed_slow = C.time_interleaved({k: runnable[k] for k in slow}, repeats)
+            timed.update({k: timed_slow[k] for k in slow[1:]})
+            forward_of.update({k: timed_slow["forward"]["min_s"] for k in slow[1:]})
         for row in rows:
             if row["kind"] in timed:
                 row["run_s"] = timed[row["kind"]]["min_s"]
-                row["over_forward"] = row["run_s"] / timed["forward"]["min_s"]
+                row["rounds"] = timed[row["kind"]]["repeats"]
+                row["over_forward"] = row["run_s"] / forward_of[row["kind"]]
             timing.append(row)
             C.say(row)
         runnable.clear()
     at_largest = {r["kind"]: r.get("over_forward") for r in timing if r["batch"] == cfg["time_batches"][-1]}
     summary = {"batch": cfg["time_batches"][-1], "grad_over_forward": at_largest}
     md = ("Value-and-gradient of the mean RMSE w.r.t. the gains vs the forward run, float64, "
-          f"{round(cfg['t_final'] / C.DT)} steps; the kinds of a batch timed in alternation, run_s the fastest of "
-          f"{repeats} rounds. Memory: XLA's buffer assignment (temporaries, arguments, outputs). "
+          f"{round(cfg['t_final'] / C.DT)} steps; the kinds of a batch timed in alternation, in two groups (the "
+          "forward run with the adjoint, then the forward run again with JAX's reverse modes; each ratio over its own "
+          "group's forward run), run_s the fastest of `rounds`. Memory: XLA's buffer assignment (temporaries, arguments, outputs). "
           "kernels_per_step: XLA fusions in the largest loop body (for the gradient, the reverse step), each of "
           "which streams the batch through memory once: on XLA's CPU backend the time per step grows with it.\n\n"
-          + C.md_table(timing, ["batch", "kind", "run_s", "over_forward", "kernels_per_step", "temp_mib", "total_mib",
-                                "note"])
+          + C.md_table(timing, ["batch", "kind", "run_s", "over_forward", "rounds", "kernels_per_step", "temp_mib",
+                                "total_mib", "note"])
           + "\nMemory against horizon and batch (compiled, not run):\n\n"
           + C.md_table(memory, ["batch", "t_final", "steps", "kind", "temp_mib", "total_mib"]))
     payload = {"config": cfg, "smoke": args.smoke, "load_average_start": load_start, "timing": timing,

@@ -21,10 +21,10 @@ Why: JAX's own reverse pass of the loop stores and reloads dozens of residual ar
 step, and XLA's CPU backend runs it as ~94 kernels per step against the forward step's
 16 (benchmarks/results/bench_gradient.md); the hand-written step is one recomputation of
 the four stages and four elementwise transposes, 29 kernels. Measured on a 2-core AMD
-EPYC (benchmarks/bench_gradient.py --streamed, 2026-12-21 17:02; docs/tuning.md has the
-runs): the tuning loss's value-and-gradient costs 2.6-3.2 forward runs at batch 16 and
-256 and 4.4 at 4096 over 2 s, 2.9 at 16 over 8 s, against 9-47 by JAX's reverse mode, and
-compiles (lowering included) in 2.0-3.5 s against 5-7 s.
+EPYC (benchmarks/bench_gradient.py --streamed, 2026-12-21 19:30 and 19:45; docs/tuning.md
+has the runs and where the floor is): the tuning loss's value-and-gradient costs 2.3-3.3
+forward runs at batch 16 and 256 and 4.1-4.7 at 4096 over 2 s, 2.8 at 16 over 8 s, against
+8.5-27 by JAX's reverse mode, and compiles (lowering included) in 1.4-2.8 s against 3.3-7.0 s.
 
 Exactness: the transposes are those of the forward operations (the hard mode switch, the
 clip at +-V_max and the clamp's switch are constant where they are differentiable, and
