@@ -136,9 +136,10 @@ FRICTION_FIELDS = ("b1", "bp", "Tc1", "Tcp")
 """The ``Params`` fields whose nonzero values switch friction on in the loop."""
 
 
-def static_features(params, gains) -> tuple[bool, bool]:
+def static_features(params, gains, traced=True) -> tuple[bool, bool]:
     """``(friction, b_hat)``: whether the loop needs friction and the controller's own
-    backlash estimate for these params and gains (True for traced values: they may).
+    backlash estimate for these params and gains (``traced``: what traced values count as;
+    by default True: they may).
 
     A caller that traces values it has seen concretely (a sweep's chunk function, a tuning
     loss) computes these on the concrete values and passes them as ``_features``: otherwise
@@ -146,7 +147,7 @@ def static_features(params, gains) -> tuple[bool, bool]:
     cost the forward run 1.3-1.6x (measured, 2-core AMD EPYC, float64, 2 s: 102 against
     161 ms at 4096 runs, 8.7 against 11.3 ms at 256; the same bits).
     """
-    return _friction_set(params), _any_set(gains.B_hat, ignore_nan=True)
+    return _friction_set(params, traced), _any_set(gains.B_hat, ignore_nan=True, traced=traced)
 
 
 def _friction_set(params, traced=True) -> bool:
@@ -157,17 +158,14 @@ def _known_features(features, params, gains) -> tuple[bool, bool]:
     """``static_features`` where the values are traced, the switches ``features`` (those of
     the concrete values behind them) turn off: an off switch that concrete values here need
     is a caller's error."""
-    friction, b_hat = static_features(params, gains)
-    known_friction, known_b_hat = (bool(f) for f in features)
-    needed = (("friction (b1, bp, Tc1, Tcp)", known_friction, _friction_set(params, traced=False)),
-              ("the controller's backlash estimate (B_hat)", known_b_hat,
-               _any_set(gains.B_hat, ignore_nan=True, traced=False)))
-    for name, known, here in needed:
-        if here and not known:
+    known = tuple(bool(f) for f in features)
+    names = ("friction (b1, bp, Tc1, Tcp)", "the controller's backlash estimate (B_hat)")
+    for name, on, needed in zip(names, known, static_features(params, gains, traced=False)):
+        if needed and not on:
             raise ValueError(f"{name} was left out of this run, decided on other values (the plants a tuning loss "
                              "was built with, a sweep's table), but these params and gains set it: build the loss "
                              "on plants that have it")
-    return friction and known_friction, b_hat and known_b_hat
+    return tuple(may and on for may, on in zip(static_features(params, gains), known))
 
 
 def _check_samples(name, signal, n_steps, dt):

@@ -134,12 +134,15 @@ def _features(spec: Sweep, table: Mapping[str, np.ndarray]) -> tuple[bool, bool]
     friction torques of zero and a second mode estimate in every run (the forward run
     1.3-1.6x slower; ``jaxsim._simulate.static_features``). Decided on the whole table, so
     every chunk and shard runs one program."""
-    from ._simulate import FRICTION_FIELDS, _any_set
+    from types import SimpleNamespace
+
+    from ._simulate import FRICTION_FIELDS, static_features
     from ._sweep_spec import base_values
 
     base = base_values(spec)
-    column = lambda f: np.asarray(table[f] if f in table else base[f], dtype=float)
-    return _any_set(*map(column, FRICTION_FIELDS)), _any_set(column("B_hat"), ignore_nan=True)
+    columns = SimpleNamespace(**{f: np.asarray(table[f] if f in table else base[f], dtype=float)
+                                 for f in (*FRICTION_FIELDS, "B_hat")})
+    return static_features(columns, columns)  # the columns stand for both params and gains
 
 
 def _chunk_metrics(cols, base_p, base_g, reference, disturbance, sensor, drive_only, st: _Static, devices: tuple):

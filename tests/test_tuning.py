@@ -235,7 +235,6 @@ def test_loss_does_not_retrace_for_new_plants():
                                rtol=1e-12)
 
 
-
 def test_traced_plants_skip_friction_they_do_not_have():
     """Friction is decided on the plants the loss is built with: the jitted loss, plants
     traced, has no friction torque (no tanh in its program) and equals the eager loss;
