@@ -90,6 +90,23 @@ def _streamed_fn(kind: str, batch: int, t_final: float):
     return jax.jit(f), (jnp.zeros(9), plants)
 
 
+def _time_in_groups(calls: dict, fast_rounds: int, slow_rounds: int, budget_s: float = 0.0) -> tuple[dict, dict]:
+    """``C.time_interleaved`` in two alternations, each with the forward run in it: the
+    forward run and the adjoint's kinds, then the forward run again and JAX's own
+    derivatives. In one alternation at 4096 lanes JAX's kinds (2.5-2.8 s each) made a round
+    9 s, so the adjoint's ratio rested on 3 rounds. Returns (timings by kind, the forward
+    run's timing of each kind's own alternation)."""
+    fast = [k for k in calls if k == "forward" or "adjoint" in k]
+    slow = ["forward"] + [k for k in calls if k not in fast]
+    timed = C.time_interleaved({k: calls[k] for k in fast}, fast_rounds, budget_s=budget_s)
+    forward_of = {k: timed["forward"] for k in fast}
+    if len(slow) > 1:
+        other = C.time_interleaved({k: calls[k] for k in slow}, slow_rounds, budget_s=budget_s)
+        timed.update({k: other[k] for k in slow[1:]})
+        forward_of.update({k: other["forward"] for k in slow[1:]})
+    return timed, forward_of
+
+
 def _vg_out(out):
     (value, _), grad = out
     return value, grad
@@ -110,28 +127,18 @@ def streamed(args) -> dict:
             compiled[kind], lower_s, xla_s = C.lower_and_compile(f, *a)
             compile_s[kind] = lower_s + xla_s  # lowering and compiling, as the table says
             args_of[kind] = a
-        # Two alternations, each with the forward run in it: the forward run and the adjoint
-        # kinds, then the forward run and JAX's own derivatives. In one alternation at 4096
-        # lanes JAX's kinds (2.6-2.8 s each) made a round 9 s, so the adjoint's ratio rested
-        # on 3 rounds; on its own the fast group takes as many rounds as budget_s buys.
         # Short rows take more rounds (about budget_s of timing each): their minima are
         # milliseconds, which one busy moment of the machine moves.
-        fast = [k for k in cfg["kinds"] if k == "forward" or k.startswith("reverse, adjoint")]
-        groups = [fast, ["forward"] + [k for k in cfg["kinds"] if k not in fast]]
-        for group in groups:
-            if len(group) < 2:
-                continue
-            timed = C.time_interleaved({k: (lambda k=k: compiled[k](*args_of[k])) for k in group}, repeats,
-                                       budget_s=cfg["budget_s"])
-            fwd, fwd_cpu, fwd_med = (timed["forward"][k] for k in ("min_s", "cpu_s", "median_s"))
-            for kind in group[1:] if group is not fast else group:
-                r = timed[kind]
-                rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
-                             "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd,
-                             "median_over_forward": r["median_s"] / fwd_med, "rounds": r["repeats"],
-                             "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd_cpu,
-                             "compile_s": compile_s[kind], **_memory(compiled[kind])})
-                C.say(rows[-1])
+        timed, forward_of = _time_in_groups({k: (lambda k=k: compiled[k](*args_of[k])) for k in compiled}, repeats,
+                                            repeats, budget_s=cfg["budget_s"])
+        for kind in cfg["kinds"]:
+            r, fwd = timed[kind], forward_of[kind]
+            rows.append({"batch": batch, "t_final": t_final, "steps": round(t_final / C.DT), "kind": kind,
+                         "run_s": r["min_s"], "median_s": r["median_s"], "over_forward": r["min_s"] / fwd["min_s"],
+                         "median_over_forward": r["median_s"] / fwd["median_s"], "rounds": r["repeats"],
+                         "cpu_s": r["cpu_s"], "cpu_over_forward": r["cpu_s"] / fwd["cpu_s"],
+                         "compile_s": compile_s[kind], **_memory(compiled[kind])})
+            C.say(rows[-1])
         compiled.clear()
     md = ("The tuning loss (`jaxsim.tuning.make_loss`: mean RMSE over a batch of plants, B from 0.025 to 0.4 mm, "
           "metrics streamed by `jaxsim.evaluate`) and its value-and-gradient with respect to the nine log-gains, "
@@ -194,22 +201,12 @@ def main(argv=None) -> dict:
             else:
                 runnable[kind] = lambda c=compiled: c(params, gains)
             rows.append(row)
-        # As in streamed(): the forward run and the adjoint in one alternation (fast_repeats
-        # rounds), the forward run and JAX's reverse modes in another; each ratio over the
-        # forward run of its own alternation.
-        fast = [k for k in runnable if k == "forward" or "adjoint" in k]
-        slow = ["forward"] + [k for k in runnable if k not in fast]
-        timed = C.time_interleaved({k: runnable[k] for k in fast}, max(repeats, cfg["fast_repeats"]))
-        forward_of = {k: timed["forward"]["min_s"] for k in fast}
-        if len(slow) > 1:
-            timed_slow = C.time_interleaved({k: runnable[k] for k in slow}, repeats)
-            timed.update({k: timed_slow[k] for k in slow[1:]})
-            forward_of.update({k: timed_slow["forward"]["min_s"] for k in slow[1:]})
+        timed, forward_of = _time_in_groups(runnable, max(repeats, cfg["fast_repeats"]), repeats)
         for row in rows:
             if row["kind"] in timed:
                 row["run_s"] = timed[row["kind"]]["min_s"]
                 row["rounds"] = timed[row["kind"]]["repeats"]
-                row["over_forward"] = row["run_s"] / forward_of[row["kind"]]
+                row["over_forward"] = row["run_s"] / forward_of[row["kind"]]["min_s"]
             timing.append(row)
             C.say(row)
         runnable.clear()
