@@ -8,6 +8,7 @@ metric.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Optional, Sequence
 
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._metrics import STEP_FIELDS, control_energy, count_switches, effort, rmse_arrays, segment_starts_from_ref, segment_stepinfo
+from ._metrics import STEP_FIELDS, _check_options, control_energy, count_switches, effort, rmse_arrays, segment_starts_from_ref, segment_stepinfo
 from ._modes import GAP
 from ._simulate import Trajectory
 
@@ -157,6 +158,15 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
         # ``reference_segments`` leaves out a jump at t_final).
         segment_starts = [s for s in segment_starts_from_ref(t, np.asarray(traj.ref)) if s < t[-1]] or [float(t[0])]
     starts = tuple(float(s) for s in segment_starts)
+    _check_options("segment_stepinfo", settling_threshold, (0.1, 0.9))
+    out = _summarize(traj, starts, settling_threshold, voltage_limit)
+    return {k: out[k] for k in metric_names(len(starts)) if k in out}  # jit returns keys sorted
+
+
+# One compiled program per trajectory shape and segment list, instead of some sixty
+# operations dispatched (and, for each new shape, compiled) one by one.
+@functools.partial(jax.jit, static_argnames=("starts",))
+def _summarize(traj: Trajectory, starts: tuple, settling_threshold, voltage_limit) -> dict:
     y = traj.x[..., 0]
     err = jnp.abs(y - traj.ref)
     out = {"rmse": rmse(traj), "max_abs_error": jnp.max(err, axis=-1), "final_abs_error": err[..., -1]}
