@@ -49,6 +49,7 @@ def _check(out, names):
     assert _rel(x_a, x_j) < 1e-10
 
 
+@pytest.mark.slow
 def test_switched_clamp_through_saturation_switches_and_divergence():
     """Gap mode, the 3 V clamp, an unlimited lane, one lane that diverges, 293 steps
     (segments of 18: the last one partly masked)."""
@@ -63,6 +64,7 @@ def test_switched_clamp_through_saturation_switches_and_divergence():
     _check(out, names)
 
 
+@pytest.mark.slow
 def test_cache_sized_segments_for_large_blocks(monkeypatch):
     """The layout of a large block (segments shortened so that their replayed states stay
     in the cache): here forced by a 1-byte budget, 211 steps (prime: no divisor, the last
@@ -87,6 +89,7 @@ def test_cache_sized_segments_for_large_blocks(monkeypatch):
     _check(out, names)
 
 
+@pytest.mark.slow
 def test_recorded_and_replayed_layouts_give_the_same_gradients(monkeypatch):
     """A block whose states fit in ``RECORD_BYTES`` is recorded by the forward pass (one
     segment, no replay); the checkpointed layout replays the same steps: the same
@@ -128,6 +131,7 @@ def test_recorded_and_replayed_layouts_give_the_same_gradients(monkeypatch):
     jax.clear_caches()
 
 
+@pytest.mark.slow
 def test_back_calculation_drive_only_friction_disturbance_and_save_every():
     p = dataclasses.replace(Params.default(), B=jnp.array([5e-5, 2e-4, 4e-4]), V_max_d=6.0, b1=2e-3, Tc1=5e-3,
                             Tcp=1e-3, bp=1e-4)
@@ -141,6 +145,7 @@ def test_back_calculation_drive_only_friction_disturbance_and_save_every():
     _check(out, names)
 
 
+@pytest.mark.slow
 def test_drive_only_flag_smooth_reference_unbatched():
     """The sweeps' drive-only flag inside the switched program, a sine reference (read at
     every stage), one unbatched run."""
@@ -152,6 +157,7 @@ def test_drive_only_flag_smooth_reference_unbatched():
     assert all(float(g_a[n][1]) == 0.0 for n in names)  # mode 1's gains act nowhere
 
 
+@pytest.mark.slow
 def test_plant_parameter_gradients_take_the_general_path():
     p0 = dataclasses.replace(Params.default(), B=jnp.array([1e-4, 3e-4]))
     grads = {}
@@ -185,6 +191,7 @@ def test_central_differences_where_nothing_switches():
     np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_tuning_loss_uses_the_adjoint_and_forward_mode_its_twin():
     plants = dataclasses.replace(Params.default(), B=jnp.array([5e-5, 3e-4]))
     gm = make_gain_map(Gains.default(), "all", "log")

@@ -79,7 +79,10 @@ def out_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("bench")
 
 
-@pytest.mark.parametrize("name", SCRIPTS)
+# The default tier runs the two scripts whose baselines the tests above check (numba,
+# scipy); --full runs every script.
+@pytest.mark.parametrize("name", [n if n in ("bench_numba", "bench_work_precision")
+                                  else pytest.param(n, marks=pytest.mark.slow) for n in SCRIPTS])
 def test_script_smoke(name, out_dir):
     module = importlib.import_module(name)
     with contextlib.redirect_stdout(io.StringIO()):
@@ -106,8 +109,9 @@ def test_script_smoke(name, out_dir):
 def test_summary_from_smoke_results(out_dir):
     import run_all
 
-    if not (out_dir / "bench_numba.json").exists():
-        pytest.skip("needs the smoke results of test_script_smoke")
+    if not (out_dir / "bench_numba.json").exists():  # run alone or before test_script_smoke
+        with contextlib.redirect_stdout(io.StringIO()):
+            importlib.import_module("bench_numba").main(["--smoke", "--out", str(out_dir)])
     text = run_all.summarize(out_dir)
     assert "| steps/s vs the numba scalar loop | >= 5x |" in text
     assert (out_dir / "summary.md").exists()

@@ -183,6 +183,7 @@ def _rmse(params, gains, x0, c0, ref):
     return jnp.sqrt(jnp.mean((traj.x[:, 0] - traj.ref) ** 2)), traj
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences_without_switches():
     x0, c0, ref = _hold_scenario()
     _, traj = _rmse(P, G, x0, c0, ref)
@@ -203,6 +204,7 @@ def test_gradients_match_finite_differences_without_switches():
         np.testing.assert_allclose(grad[i], float(fd), rtol=2e-5, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_checkpointed_gradient_equals_plain():
     x0, c0, ref = _hold_scenario()
 
@@ -246,6 +248,7 @@ def test_drive_only_keeps_anti_drive_off():
     assert np.abs(np.asarray(sw.u[:, 1])).max() > 1.0  # the anti-drive acts in the gap
 
 
+@pytest.mark.slow
 def test_integrators_converge_at_their_order_on_a_smooth_case():
     # Unlimited voltages and a loaded flank throughout: the closed loop is smooth, so the
     # step-halving error ratio of the fastest state (omega_p) approaches 2^order.
@@ -358,6 +361,7 @@ def test_params_dict_roundtrip_and_replace():
     assert float(P.n) == 10.0 and abs(float(P.Kbar) - 10.0) < 1e-12 and abs(float(P.gap) - 0.1) < 1e-15
 
 
+@pytest.mark.slow
 def test_grad_and_vmap_over_any_param_leaf():
     def final_angle(params):
         return simulate(params, G, t_final=0.2).x[-1, 0]
@@ -369,6 +373,7 @@ def test_grad_and_vmap_over_any_param_leaf():
     np.testing.assert_allclose(out[1], final_angle(P), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_smoothed_mode_selection_converges_to_the_hard_switch():
     hard = simulate(P, G, t_final=12.0, save_every=10)
     errs = [float(jnp.abs(simulate(P, G, t_final=12.0, save_every=10, mode_temperature=T).x[:, 0] - hard.x[:, 0]).max())

@@ -28,6 +28,7 @@ def test_tests_run_on_one_device_per_core():
     assert len(jax.devices()) == _devices.physical_cores()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [1, 100])
 def test_sharded_and_blocked_runs_equal_one_device_unblocked(n):
     """Padded batches, every lane block: the same bits as one device without blocks, for
@@ -59,6 +60,7 @@ def test_layout_pads_to_lane_multiples():
     assert _devices.layout(100, 1, None) == (1, 1, 112)
 
 
+@pytest.mark.slow
 def test_gradients_through_the_sharded_path():
     params = dataclasses.replace(P, B=jnp.linspace(1e-4, 2e-3, 40))
     loss = lambda kp, dev, how: jnp.mean(jaxsim.evaluate(params, dataclasses.replace(G, kp=kp), t_final=0.5,
@@ -87,6 +89,7 @@ def _devices_in_fresh_process(env_extra, before=""):
     return int(out.stdout.split()[-1])
 
 
+@pytest.mark.slow
 def test_configuration_respects_the_user():
     cores = _devices.physical_cores()
     assert _devices_in_fresh_process({}) == cores

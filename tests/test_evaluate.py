@@ -59,7 +59,9 @@ REFERENCES = {
 }
 
 
-@pytest.mark.parametrize("name", list(REFERENCES))
+# The default tier runs two reference kinds (a sampled staircase, a smooth sine); --full runs all.
+@pytest.mark.parametrize("name", [n if n in ("samples", "sine") else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in REFERENCES])
 def test_every_reference_kind_random_parameters(name):
     ref, tf = REFERENCES[name]
     params = _random_params(6, seed=len(name))
@@ -68,18 +70,21 @@ def test_every_reference_kind_random_parameters(name):
     assert_same_metrics(jaxsim.evaluate(params, G, ref, t_final=tf), stored)
 
 
+SLOW = pytest.mark.slow  # the full tier (--full)
+
+
 @pytest.mark.parametrize("options", [
-    dict(controller="drive_only"),
-    dict(controller_period=5e-3),
+    pytest.param(dict(controller="drive_only"), marks=SLOW),
+    pytest.param(dict(controller_period=5e-3), marks=SLOW),
     dict(controller_period=4e-3, controller="drive_only", save_every=8),
-    dict(save_every=7, t_final=2.8),
-    dict(method="heun", contact_law="no_pull"),
-    dict(mode_temperature=1e-3),
+    pytest.param(dict(save_every=7, t_final=2.8), marks=SLOW),
+    pytest.param(dict(method="heun", contact_law="no_pull"), marks=SLOW),
+    pytest.param(dict(mode_temperature=1e-3), marks=SLOW),
     # 2801 samples in blocks of 4: 701 blocks, a prime, so the checkpointed loop runs 27
     # segments of 26 blocks and leaves the one past the end out of the metrics.
-    dict(checkpoint=True),
+    pytest.param(dict(checkpoint=True), marks=SLOW),
     # 2004 samples: whole blocks, the only case whose last block is not padded.
-    dict(t_final=2.003),
+    pytest.param(dict(t_final=2.003), marks=SLOW),
 ], ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
 def test_controllers_and_options(options):
     ref = jaxsim.paper_reference(t_reverse=1.2)
@@ -89,6 +94,7 @@ def test_controllers_and_options(options):
     assert_same_metrics(jaxsim.evaluate(params, G, ref, **kw), stored)
 
 
+@pytest.mark.slow
 def test_unbatched_and_multi_axis_batches():
     ref = jaxsim.paper_reference(t_reverse=1.0)
     one = jaxsim.evaluate(P, G, ref, t_final=2.0)
@@ -103,6 +109,7 @@ def test_unbatched_and_multi_axis_batches():
     assert_same_metrics(grid, jaxsim.summarize(jaxsim.simulate(params, gains, ref, t_final=2.0), (0.0, 1.0)))
 
 
+@pytest.mark.slow
 def test_diverged_failed_and_subsets():
     # Positive feedback on the drive without a voltage limit diverges; the others fail to
     # settle or are lost: every failure cause and the NaN / -1 masking.
@@ -142,6 +149,7 @@ def test_segment_metrics_agree_with_python_control():
         assert abs(float(m[f"seg{s}_rise_time"]) - pc["RiseTime"]) <= 2e-3 + 1e-12
 
 
+@pytest.mark.slow
 def test_memory_does_not_grow_with_the_horizon():
     """No (batch, T) array: XLA's temporaries grow with the batch and not with batch x T."""
 
@@ -156,6 +164,7 @@ def test_memory_does_not_grow_with_the_horizon():
     assert wide - long < 192 * 1000 * 8, (long, wide)
 
 
+@pytest.mark.slow
 def test_evaluate_under_jit_and_grad():
     """Traced parameters (a sweep chunk, a tuning loss): segments come from the default
     reference; the RMSE gradient equals the stored trajectory's."""
@@ -192,6 +201,7 @@ def test_evaluate_under_jit_and_grad():
             np.testing.assert_allclose(a, b, rtol=1e-15, atol=1e-14 if k in TIME_KEYS else 0, err_msg=k)
 
 
+@pytest.mark.slow
 def test_float32_runs_stay_float32():
     """A float32 run: every float metric is float32 on the host and traced (numpy would
     promote an int32 sample index times a float32 spacing to float64), within float32

@@ -40,6 +40,7 @@ def plain():
 # --- neutral settings reproduce the preset bit for bit -------------------------------------
 
 
+@pytest.mark.slow
 def test_neutral_options_are_the_preset(plain):
     # A zero disturbance, a perfect sensor, B_hat = B and the back-calculation without
     # saturation all go through their own code paths and must not change one bit.
@@ -89,6 +90,7 @@ def test_batched_disturbance_equals_one_by_one():
     assert float(jnp.abs(batch.theta1[2] - batch.theta1[0]).max()) > 1e-3
 
 
+@pytest.mark.slow
 def test_random_disturbance_statistics_and_seeds():
     d = jaxsim.random_disturbance(0.3, 4.0, seed=np.arange(64), offset=0.1)
     t = jnp.linspace(0.0, 400.0, 40001)
@@ -150,6 +152,7 @@ def test_step_noise_is_standard_normal_and_per_run():
     np.testing.assert_array_equal(np.asarray(step_noise(seeds[7], 31, jnp.float64)), draws[:, 31, 7])
 
 
+@pytest.mark.slow
 def test_noisy_runs_depend_only_on_their_seed():
     # The same seeds in another order and another batch: each run the same, bit for bit.
     def run(seeds):

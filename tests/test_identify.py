@@ -76,6 +76,7 @@ def test_measured_trajectory_fills_unmeasured_with_nan():
 
 # --- recovery from noise-free data ----------------------------------------------------------
 
+@pytest.mark.slow
 def test_recovers_B_from_noise_free_data():
     res = _batch_fit()
     assert abs(float(res.estimates["B"][0]) / B_TRUE - 1) < 1e-9
@@ -88,6 +89,7 @@ def test_recovers_B_from_noise_free_data():
     assert res.gap_crossings_model[0] == 2 and res.gap_crossings[0] == 2
 
 
+@pytest.mark.slow
 def test_recovers_B_K_C_together_from_noise_free_data():
     truth = _truth()
     meas = measured_trajectory(truth.t, truth.x[:, 0], truth.x[:, 2], truth.ref)
@@ -102,6 +104,7 @@ def test_recovers_B_K_C_together_from_noise_free_data():
 
 # --- the Gauss-Newton standard deviation against the spread over noise seeds ---------------------
 
+@pytest.mark.slow
 def test_std_matches_spread_over_noise_seeds():
     res = _batch_fit()
     est, std = np.asarray(res.estimates["B"][1:]), np.asarray(res.std["B"][1:])
@@ -364,6 +367,7 @@ def test_bad_data_raises_a_clear_error(case, match):
 
 # --- the command line, end to end ---------------------------------------------------------------
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path, capsys):
     # `jaxsim identify` as registered in jaxsim.cli, on a run of the switched controller
     # that assumed B_hat = 0.4 mm on a 1 mm plant: the controller's parameters (B_hat

@@ -368,6 +368,7 @@ def test_never_settles_or_never_rises_gives_nan():
     assert np.isnan(float(flat.rise_time)) and np.isnan(float(flat.settling_time))
 
 
+@pytest.mark.slow
 def test_transient_time_is_nan_when_the_response_never_settles():
     """MATLAB: SettlingTime and TransientTime are NaN when y is still outside the band at
     the end of the data. A response that runs off to inf or NaN (a diverged simulation)

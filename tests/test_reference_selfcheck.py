@@ -195,6 +195,7 @@ def test_saturation_and_clamp():
     assert any(tag == "drive_exit" for _, tag, *_ in res.event_log)
 
 
+@pytest.mark.slow
 def test_sliding_clamp_matches_a_fine_fixed_step_solution():
     """Where the clamping law chatters, the Filippov slide is what fixed steps converge to."""
     P = dict(PRESET, V_max_d=8.0, V_max_a=8.0)

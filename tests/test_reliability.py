@@ -275,6 +275,7 @@ print(used, repr(float(m["rmse"])))
 """
 
 
+@pytest.mark.slow
 def test_compiled_programs_cache_between_processes(tmp_path, monkeypatch):
     """JAXSIM_CACHE_DIR=<folder>: a first process writes its compiled programs there, a
     second identical one reads them and gets the same numbers; =off turns it off (nothing
@@ -369,6 +370,7 @@ def cli_results(tmp_path_factory):
     return results
 
 
+@pytest.mark.slow
 def test_cli_user_errors_are_one_line(cli_results):
     """Exit 2 for usage errors, 1 for the rest; stderr is exactly `jaxsim <command>:
     error: <message>`, one line, no traceback."""

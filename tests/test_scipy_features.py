@@ -97,7 +97,8 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c in ("random disturbance", "B_hat = 2 B")
+                                  else c for c in CASES])
 def test_feature_matches_scipy_reference(case, preset_ref):
     params, gains, ref, t_final, kw, max_dev, max_drmse = CASES[case]
     sref, dev, drmse = _compare(params, gains, ref, t_final, **kw)
@@ -131,6 +132,7 @@ def test_backlash_inverse_converges():
     assert drmse < 2.5e-5, drmse
 
 
+@pytest.mark.slow
 def test_back_calculation_through_saturation():
     # A 0.8 rad, 1 Hz sine reference keeps the drive at its 24 V limit ~2/3 of the time, with
     # saturation entries and exits located in the flow. Measured: 1.7e-4, 2.7e-5 rad.
@@ -161,7 +163,8 @@ SAMPLED = {
 }
 
 
-@pytest.mark.parametrize("case", list(SAMPLED))
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.slow) if c.startswith("backlash inverse")
+                                  else c for c in SAMPLED])
 def test_sampled_controller_with_new_options(case):
     params, gains, kw, max_dev, max_drmse = SAMPLED[case]
     sref, dev, drmse = _compare(params, gains, jaxsim.paper_reference(t_reverse=0.6), 1.2,

@@ -250,6 +250,7 @@ def test_metrics_match_trajectory_functions(plain):
     assert np.all(res["gap_entries"][res["B"] == 0] == 0)  # no backlash, no gap
 
 
+@pytest.mark.slow
 def test_diverged_samples_flagged_counted_never_dropped():
     # Positive feedback on the drive without a voltage limit grows without bound.
     kp0 = [25.8667, -2000.0, 25.8667, -20000.0, 25.8667]
@@ -331,6 +332,7 @@ def test_results_open_with_numpy_and_csv(plain):
     assert meta["n_samples"] == len(res) and meta["chunk_size"] == CHUNK
 
 
+@pytest.mark.slow
 def test_two_host_devices_equal_one_device(plain, tmp_path):
     """`jaxsim sweep --cpu-devices 2` in a fresh process: each chunk of 32 is split over two
     host devices (16 each), where the one-device run had chunks of 16; same bits."""
@@ -349,6 +351,7 @@ def test_two_host_devices_equal_one_device(plain, tmp_path):
         assert _equal(got[k], res[k][:32]), k
 
 
+@pytest.mark.slow
 def test_dask_shards_equal_one_run(plain, tmp_path, monkeypatch):
     pytest.importorskip("distributed")
     res, _ = plain
@@ -390,6 +393,7 @@ def test_both_controllers_share_one_compiled_chunk(plain):
     assert np.all(res["peak_V_a"][rows] == 0) and np.all(res["energy_a"][rows] == 0)
 
 
+@pytest.mark.slow
 def test_drive_only_inside_the_switched_program_is_the_drive_only_controller():
     """simulate's internal _drive_only flag: the drive-only trajectory to rounding (the
     continuous and the sampled controller, clamp and back-calculation), the switched one

@@ -205,6 +205,7 @@ def _refuse_compute(*args, **kwargs):
     raise AssertionError("compute started")
 
 
+@pytest.mark.slow
 def test_resume_refuses_changed_inputs_and_says_what_changed(plain, tmp_path, monkeypatch):
     """A resume across a package change mixed two models in one result. The fingerprint
     now covers the resolved parameters, gains, reference, options, trajectories_every
@@ -508,6 +509,7 @@ def test_ctrl_c_keeps_whole_chunks_and_releases_the_lock(plain, tmp_path, monkey
     _assert_same(plain, sw.load_results(str(out)))
 
 
+@pytest.mark.slow
 def test_lock_between_processes_and_a_real_sigint(tmp_path, monkeypatch):
     """A second run on a directory another process is computing is refused at once (not
     queued, not accepted); a real SIGINT then stops the first with exit 130 and one line

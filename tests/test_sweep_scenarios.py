@@ -32,6 +32,7 @@ def result():
     return sw.run_sweep(sw.from_toml_dict(DOC), progress=False)
 
 
+@pytest.mark.slow
 def test_rows_are_the_runs_they_name(result):
     spec = sw.from_toml_dict(DOC)
     for c in ("preload",):  # the scheme that uses every input (one compile: the test's cost)
@@ -47,6 +48,7 @@ def test_rows_are_the_runs_they_name(result):
             np.testing.assert_allclose(result[k][i], np.asarray(v), rtol=1e-9, atol=1e-12, err_msg=f"{c} {k}")
 
 
+@pytest.mark.slow
 def test_common_random_numbers(result):
     spec = sw.from_toml_dict(DOC)
     # The same (point, draw) has the same seeds under every controller, and different
@@ -63,6 +65,7 @@ def test_common_random_numbers(result):
     np.testing.assert_allclose(va[result["controller"] == "preload"], 18.8, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_disturbance_changes_the_metrics(result):
     sel = result["controller"] == "drive_only"
     zero = result["rmse"][sel & (result["disturbance_scale"] == 0.0)]
@@ -109,6 +112,7 @@ def test_bad_scenarios_are_refused(change, match):
         sw.sample_table(sw.from_toml_dict(doc))
 
 
+@pytest.mark.slow
 def test_friction_rows_and_the_programs_static_switches():
     """The chunk program traces every value, so the sweep decides friction and B_hat on its
     table: a friction grid runs with friction (rows equal direct runs with it), a sweep

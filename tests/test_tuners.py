@@ -71,6 +71,7 @@ def test_margins_match_loop_margins(plants, margins_fn, name):
         np.testing.assert_allclose(float(m.sensitivity_peak_frequency[k]), ref.sensitivity_peak_frequency, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_margin_gradients_match_central_differences_of_loop_margins(plants):
     """d(PM, Ms)/d log-gain of all three loops: reverse and forward mode against central
     differences (h = 1e-5) of the numpy loop_margins; measured agreement 1e-8 of the largest."""
@@ -143,6 +144,7 @@ def _hold_scenario():
 HOLD, HOLD_REF = _hold_scenario()
 
 
+@pytest.mark.slow
 def test_margin_term_of_the_loss():
     """loss = mean RMSE + w * sum(max(0, 65 - PM)^2 + max(0, Ms - 1.2)^2), PM and Ms from loop_margins."""
     gmap = tuning.make_gain_map(G, "all", "log")
@@ -177,6 +179,7 @@ def test_bad_constraint_and_budget_options_raise_before_tracing(kwargs, match):
 
 # --- Levenberg-Marquardt -----------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_residuals_mean_square_and_jacobian():
     """||r||^2 is the mean over plants of the MSE on the save_every grid (numpy from simulate);
     the aux loss is make_loss's value on that grid; J^T r from forward mode matches central
@@ -202,6 +205,7 @@ def test_residuals_mean_square_and_jacobian():
     np.testing.assert_allclose(2 * jac.T @ np.asarray(r), fd, rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_levenberg_marquardt_steps_and_history():
     gmap = tuning.make_gain_map(G, "mode0", "log")
     res = tuning.make_residuals(P, HOLD_REF, gain_map=gmap, **HOLD)
@@ -235,6 +239,7 @@ def test_levenberg_marquardt_steps_and_history():
 
 # --- L-BFGS, CMA-ES, budgets -------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_lbfgs_steps_satisfy_the_wolfe_conditions():
     gmap = tuning.make_gain_map(G, "mode0", "log")
     out = tuning.tune_lbfgs(P, G, HOLD_REF, steps=3, mask="mode0", forward_time=1.0, **HOLD)

@@ -106,6 +106,7 @@ def _fake_traj(y, u, ref, diverged):
                       diverged=jnp.asarray(diverged))
 
 
+@pytest.mark.slow
 def test_per_plant_loss_terms_against_numpy():
     rng = np.random.default_rng(3)
     t = 200
@@ -140,6 +141,7 @@ def test_per_plant_loss_terms_against_numpy():
 
 # --- gradients ------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_reverse_forward_and_finite_differences_agree_without_switches():
     """Two plants (K differs), CVaR with a fractional weight, all nine log-gains."""
     x0, c0, ref = _hold_scenario()
@@ -165,6 +167,7 @@ def test_reverse_forward_and_finite_differences_agree_without_switches():
     assert abs(g_r[0]) > 1e-4 and abs(g_r[6]) > 1e-4  # not a vacuous check
 
 
+@pytest.mark.slow
 def test_smoothed_gradient_matches_its_finite_difference_across_switches():
     """With the mode blend (T = 1e-3 rad) and no drive limit (so no anti-windup clamp, the
     other discontinuity), the loss is smooth through the contact changes of a reversal."""
@@ -209,6 +212,7 @@ def test_hard_gradient_against_the_event_located_reference():
     assert err < 0.01, (err, g, truth)  # measured 1.6e-3
 
 
+@pytest.mark.slow
 def test_divergent_plant_gets_the_penalty_and_a_finite_gradient():
     params = dataclasses.replace(P, K=jnp.asarray([1e6, 1e10]))  # RK4 unstable on the stiff mesh
     gmap = tuning.make_gain_map(G, "mode0", "log")
@@ -235,6 +239,7 @@ def test_loss_does_not_retrace_for_new_plants():
                                rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_traced_plants_skip_friction_they_do_not_have():
     """Friction is decided on the plants the loss is built with: the jitted loss, plants
     traced, has no friction torque (no tanh in its program) and equals the eager loss;
@@ -283,6 +288,7 @@ def test_tune_lowers_the_loss_and_keeps_fixed_gains():
     assert np.all(g[free] != g0[free]) and np.all(g > 0)
 
 
+@pytest.mark.slow
 def test_forward_mode_tuning_follows_the_reverse_mode_path():
     kw = dict(steps=3, optimizer=optax.sgd(2.0), mask="mode0", **SHORT)
     rev = tuning.tune(P, G, STEP_REF, gradient="reverse", **kw)

@@ -99,7 +99,8 @@ def _same_metrics(traj_metrics, streamed):
 @pytest.mark.parametrize("reference, options, starts", [
     # A jump between saved samples (0.105 s, samples every 10 ms) starts its segment at
     # the jump, as evaluate times it; the jump at t_final = 0.3 s starts none.
-    (jaxsim.steps([0.0, 0.105, 0.3], [1.0, 0.5, 0.0]), dict(t_final=0.3, save_every=10), (0.0, 0.105)),
+    pytest.param(jaxsim.steps([0.0, 0.105, 0.3], [1.0, 0.5, 0.0]), dict(t_final=0.3, save_every=10), (0.0, 0.105),
+                 marks=pytest.mark.slow),
     (jaxsim.sine(0.2, 0.5), dict(t_final=0.1), ()),  # smooth: no segment (no longer one per sample)
 ], ids=["staircase", "sine"])
 def test_summarize_takes_the_segments_of_the_run(reference, options, starts):
@@ -108,6 +109,7 @@ def test_summarize_takes_the_segments_of_the_run(reference, options, starts):
     _same_metrics(jaxsim.summarize(traj), jaxsim.evaluate(P, G, reference, **options))
 
 
+@pytest.mark.slow
 def test_summarize_of_a_traced_reference_finds_the_segments_in_ref():
     ref = jaxsim.step(level=1.0, t_step=0.2)
     traj = jax.jit(lambda r: jaxsim.simulate(P, G, r, t_final=0.2))(ref)
