@@ -31,10 +31,16 @@ MISFIT_WARNING = 20.0
 """CSV columns, in SI units: t [s], theta1 [rad], theta_p [rad], ref [rad]."""
 
 
+OUTPUTS = ("identify.json",)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", help="CSV with columns t [s], theta1 [rad], theta_p [rad], ref [rad]")
     parser.add_argument("--fit", default="B", help="Params fields to estimate, comma-separated (default: B)")
     parser.add_argument("--out", default="out/identify", help="output folder (default: out/identify)")
+    from .cli import add_force_argument
+
+    add_force_argument(parser, OUTPUTS)
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="override a field of the default preset [SI], e.g. --param B=2e-4 (the initial "
                              "guess of a fitted field, the known value of the others); repeatable")
@@ -227,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     temperature = _temperature(args.jacobian_temperature)
     starts = _starts(args.starts)
     data = read_csv(args.data)
-    prepare_out_dir(args.out)
+    prepare_out_dir(args.out, command="identify", outputs=OUTPUTS, force=args.force)
     measured = measured_trajectory(data["t"], data["theta1"], data["theta_p"], data["ref"])
     noise = None if args.noise is None else {"theta1": args.noise[0], "theta_p": args.noise[1]}
     print(f"jaxsim identify: {args.data}: {len(data['t'])} samples, {data['t'][0]:g} to {data['t'][-1]:g} s; "

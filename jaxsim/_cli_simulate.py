@@ -18,6 +18,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backlash", type=float, default=None, help="backlash B [m] (default: preset, 1e-4)")
     parser.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     parser.add_argument("--no-plot", action="store_true", help="skip the figure")
+    from .cli import add_force_argument
+
+    add_force_argument(parser, OUTPUTS)
+
+
+OUTPUTS = ("metrics.json", "simulate.png")
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -33,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from .cli import prepare_out_dir, write_json
 
     check_args(args)
-    prepare_out_dir(args.out)
+    prepare_out_dir(args.out, command="simulate", outputs=OUTPUTS, force=args.force)
     import jax
 
     if args.dtype == "float64":

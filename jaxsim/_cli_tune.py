@@ -14,8 +14,14 @@ import math
 import os
 
 
+OUTPUTS = ("gains.json", "history.csv")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from .cli import add_force_argument
+
     parser.add_argument("--out", default="out/tune", help="output folder (default: out/tune)")
+    add_force_argument(parser, OUTPUTS)
     parser.add_argument("--steps", type=int, default=40, help="Adam steps (default 40)")
     parser.add_argument("--lr", type=float, default=0.1, help="learning rate on log-gains (default 0.1)")
     parser.add_argument("--plants", type=int, default=16, help="plants in the training batch (default 16)")
@@ -70,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     from .cli import prepare_out_dir, write_json
 
     check_args(args)
-    prepare_out_dir(args.out)
+    prepare_out_dir(args.out, command="tune", outputs=OUTPUTS, force=args.force)
     import jax
 
     if not args.float32:

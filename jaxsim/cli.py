@@ -120,16 +120,55 @@ def check_horizon(t_final: float, dt: float) -> None:
                          f"({t_final / dt:g} steps)")
 
 
-def prepare_out_dir(path: str, option: str = "--out") -> None:
-    """Create the output folder and prove it writable now, not after the compute."""
+# The file jaxsim leaves in each output folder it creates (or finds empty): the folder is
+# then jaxsim's, and a later command may write its outputs there (a rerun replaces its own).
+OUT_MARKER = ".jaxsim-out"
+
+
+def add_force_argument(parser, outputs: tuple[str, ...]) -> None:
+    """``--force``: write into an --out folder jaxsim did not make, replacing ``outputs``."""
+    parser.add_argument("--force", action="store_true",
+                        help=f"write into an --out folder that jaxsim did not make (not empty, no {OUT_MARKER}), "
+                             f"replacing {', '.join(outputs)} there")
+
+
+def prepare_out_dir(path: str, option: str = "--out", *, command: str = "", outputs: tuple[str, ...] = (),
+                    force: bool = False) -> None:
+    """Create the output folder, or take one jaxsim made, and prove it writable now.
+
+    A folder is jaxsim's when this call creates it, finds it empty, or finds ``OUT_MARKER``
+    in it (written here in the first two cases). Any other folder is the user's: refused
+    before any compute, nothing in it touched, unless ``force``, which writes ``outputs``
+    (the file names the command writes) there and replaces those alone.
+
+    Raises:
+        UsageError: no folder named, or a folder of the user's without ``force``.
+        OSError: a file in the way, or a folder that cannot be written.
+    """
     if not path:
         raise UsageError(f"{option} must name a folder")
     if os.path.exists(path) and not os.path.isdir(path):
         raise OSError(f"cannot write to {option} {path!r}: it is a file, not a folder")
+    marker = os.path.join(path, OUT_MARKER)
+    ours = not os.path.exists(path) or not os.listdir(path)
+    created, up = [], os.path.abspath(path)  # the folders makedirs will create are jaxsim's too
+    while not os.path.exists(up):
+        created.append(up)
+        up = os.path.dirname(up)
+    if not ours and not os.path.isfile(marker) and not force:
+        there = [name for name in outputs if os.path.exists(os.path.join(path, name))]
+        what = f"it holds {', '.join(there)}" if there else "it is not empty"
+        raise UsageError(f"{option} {path!r} is not a folder jaxsim made ({what}, no {OUT_MARKER}): nothing "
+                         f"written; name a new or empty folder, or add --force to write "
+                         f"{', '.join(outputs) or 'the outputs'} there")
     try:
         os.makedirs(path, exist_ok=True)
         with tempfile.TemporaryFile(dir=path):
             pass
+        for folder in (created or [path]) if ours else []:
+            with open(os.path.join(folder, OUT_MARKER), "w") as fh:
+                fh.write(f"jaxsim {command}: this folder holds jaxsim's outputs; jaxsim commands may "
+                         f"write theirs here\n")
     except OSError as err:
         reason = err.strerror or str(err)
         raise OSError(err.errno, f"cannot write to {option} {path!r}: {reason}") from None

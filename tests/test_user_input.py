@@ -200,3 +200,71 @@ def test_identify_option_values_are_usage_errors(tmp_path, capsys, option, match
 
     assert cli.main(["identify", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "out"), *option]) == 2
     assert re.fullmatch(f"jaxsim identify: error: {match}\n", capsys.readouterr().err)
+
+
+# --------------------------------------------------------------------------------------
+# Output folders: a command writes only into a folder jaxsim made, or with --force
+# --------------------------------------------------------------------------------------
+
+_IDENTIFY_CSV = "t,theta1,theta_p,ref\n0.0,0.0,0.0,1.0\n0.001,0.0,0.0,1.0\n0.002,0.0,0.0,1.0\n"
+
+
+@pytest.mark.parametrize("command, mine", [
+    (["simulate", "--no-plot"], "metrics.json"),
+    (["simulate", "--no-plot"], "simulate.png"),
+    (["tune", "--steps", "1"], "gains.json"),
+    (["tune", "--steps", "1"], "history.csv"),
+    (["identify", "DATA"], "identify.json"),
+], ids=lambda v: v if isinstance(v, str) else v[0])
+def test_commands_refuse_a_folder_of_the_users(tmp_path, capsys, command, mine):
+    """A folder jaxsim did not make (not empty, no marker) is refused before any compute,
+    its files untouched, with one line that names what it holds and --force."""
+    data = tmp_path / "run.csv"
+    data.write_text(_IDENTIFY_CSV)
+    out = tmp_path / "results"
+    out.mkdir()
+    (out / mine).write_text("the user's own\n")
+    argv = [str(data) if a == "DATA" else a for a in command]
+    assert jaxsim.cli.main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"it holds {mine}" in err and "--force" in err, err
+    assert sorted(p.name for p in out.iterdir()) == [mine]
+    assert (out / mine).read_text() == "the user's own\n"
+
+
+def test_folders_jaxsim_made_are_marked_and_taken_again(tmp_path):
+    """New and empty folders (and the parents made with them) get the marker; a marked
+    folder is taken by any command; --force writes into the user's folder without
+    marking it, so the next command without --force is refused again."""
+    from jaxsim.cli import OUT_MARKER, UsageError, prepare_out_dir
+
+    nested = tmp_path / "a" / "b"
+    prepare_out_dir(str(nested), command="tune", outputs=("gains.json",))
+    assert (tmp_path / "a" / OUT_MARKER).is_file() and (nested / OUT_MARKER).is_file()
+    (nested / "gains.json").write_text("{}")
+    prepare_out_dir(str(nested), command="simulate", outputs=("metrics.json",))  # marked: taken
+    prepare_out_dir(str(tmp_path / "a"), command="simulate", outputs=("metrics.json",))
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    prepare_out_dir(str(empty), command="identify", outputs=("identify.json",))
+    assert (empty / OUT_MARKER).is_file()
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / "notes.txt").write_text("mine")
+    with pytest.raises(UsageError, match="is not empty, no .jaxsim-out"):
+        prepare_out_dir(str(users), command="simulate", outputs=("metrics.json",))
+    prepare_out_dir(str(users), command="simulate", outputs=("metrics.json",), force=True)
+    assert sorted(p.name for p in users.iterdir()) == ["notes.txt"]
+    with pytest.raises(UsageError, match="--force"):
+        prepare_out_dir(str(users), command="simulate", outputs=("metrics.json",))
+
+
+def test_simulate_force_replaces_only_its_own_files(tmp_path):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "metrics.json").write_text("old")
+    (out / "notes.txt").write_text("keep")
+    assert jaxsim.cli.main(["simulate", "--no-plot", "--t-final", "0.05", "--out", str(out), "--force"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= {"switched", "drive_only"}
+    assert np.isfinite(metrics["switched"]["rmse"]) and (out / "notes.txt").read_text() == "keep"
