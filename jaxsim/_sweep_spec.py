@@ -37,12 +37,14 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import hashlib
 import inspect
 import itertools
 import json
 import math
 import numbers
+import os
 from statistics import NormalDist
 from typing import Any, Mapping, Sequence, Union
 
@@ -996,6 +998,23 @@ def make_reference(ref: Mapping[str, Any], dtype: Any = None):
         raise ValueError(f"[reference] kind {ref['kind']!r}: {err}") from None
 
 
+@functools.lru_cache(maxsize=None)
+def source_digests() -> tuple[tuple[str, str], ...]:
+    """(file name, SHA-256 in 12 hex digits) of each of the package's own source files.
+
+    Part of a sweep's fingerprint: an editable install keeps its version number while its
+    code changes, so a resume after an edit of the model is refused, naming the files that
+    changed. Read once per process (the code a process runs is the code it imported).
+    """
+    root = os.path.dirname(os.path.abspath(__file__))
+    out = []
+    for name in sorted(os.listdir(root)):
+        if name.endswith(".py"):
+            with open(os.path.join(root, name), "rb") as fh:
+                out.append((name, hashlib.sha256(fh.read()).hexdigest()[:12]))
+    return tuple(out)
+
+
 def fingerprint_inputs(spec: Sweep, trajectories_every: int | None = None) -> dict[str, Any]:
     """Everything that fixes a sweep's stored numbers, flat and labelled.
 
@@ -1003,8 +1022,9 @@ def fingerprint_inputs(spec: Sweep, trajectories_every: int | None = None) -> di
     never mixes two models: the definition (name, controllers, n, seed, dimensions), the
     resolved base point (every ``Params`` field and gain, preset plus overrides: a changed
     preset counts), the resolved reference, the simulation options and dtype,
-    ``trajectories_every`` (the stored arrays' shapes) and the jaxsim and JAX versions.
-    The labels read as the changes are reported (``base m``, ``package version``).
+    ``trajectories_every`` (the stored arrays' shapes), the jaxsim and JAX versions and
+    a digest of each of jaxsim's source files (:func:`source_digests`). The labels read
+    as the changes are reported (``base m``, ``package version``, ``source _plant.py``).
 
     Returns:
         dict label -> JSON value, in a stable order.
@@ -1030,6 +1050,7 @@ def fingerprint_inputs(spec: Sweep, trajectories_every: int | None = None) -> di
         out[f"simulation {k}"] = _json_float(v) if _is_number(v) and not _is_int(v) else v
     out["dtype"] = spec.dtype
     out["trajectories_every"] = None if trajectories_every is None else int(trajectories_every)
+    out.update((f"source {name}", digest) for name, digest in source_digests())
     return json.loads(json.dumps(out))  # the stored form (lists, not tuples), so equal means equal
 
 

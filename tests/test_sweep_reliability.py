@@ -30,7 +30,7 @@ import pytest
 from conftest import CLI_WITH_SIGINT
 
 import jaxsim
-from jaxsim import _params, _sweep_run, _sweep_store, cli
+from jaxsim import _params, _sweep_run, _sweep_spec, _sweep_store, cli
 from jaxsim import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -214,6 +214,7 @@ def test_resume_refuses_changed_inputs_and_says_what_changed(plain, tmp_path, mo
     out = str(tmp_path / "d")
     assert sw.run_sweep(SPEC, out, chunk_size=16, max_chunks=1, progress=False) is None
     old_version = jaxsim.__version__
+    edited = tuple((n, "0" * 12 if n == "_plant.py" else d) for n, d in _sweep_spec.source_digests())
     refused = [
         (dataclasses.replace(SPEC, base={"m": 0.1}), None, {}, "base m: 0.09 -> 0.1"),
         (dataclasses.replace(SPEC, dt=5e-4), None, {}, "simulation dt: 0.001 -> 0.0005"),
@@ -223,6 +224,8 @@ def test_resume_refuses_changed_inputs_and_says_what_changed(plain, tmp_path, mo
         (SPEC, None, {(jaxsim, "__version__"): "0.2.0"}, f"package version {old_version} -> 0.2.0"),
         (SPEC, None, {(_params, "_PARAM_TABLE"): tuple((r[0], r[1], r[2], 0.1 if r[0] == "m" else r[3], r[4])
                                                        for r in _params._PARAM_TABLE)}, "base m: 0.09 -> 0.1"),
+        # The same version, the model's code edited (an editable install): the file is named.
+        (SPEC, None, {(_sweep_spec, "source_digests"): lambda: edited}, "source _plant.py: "),
     ]
     for spec, every, patches, change in refused:
         with monkeypatch.context() as m:
