@@ -640,7 +640,13 @@ def evaluate(
         segment_starts = reference_segments(reference, setup.t_final)
     starts = tuple(float(s) for s in segment_starts)
     check_segment_starts(starts)
+    late = [s for s in starts if s >= setup.t_final]
+    if late:
+        raise ValueError(f"segment_starts [s] must lie before t_final = {setup.t_final:g} s (a segment that "
+                         f"starts at or after the run's end has no samples), got {starts}")
     names = metric_names(len(starts))
+    if isinstance(metrics, str):
+        raise ValueError(f"metrics is a list of metric names, e.g. [{metrics!r}], got the string {metrics!r}")
     if metrics is not None:
         unknown = [m for m in metrics if m not in names]
         if unknown:

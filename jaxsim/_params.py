@@ -57,6 +57,15 @@ GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k
 positive contact, 1 gap, 2 negative contact), the derivative filter N and the
 compensation parameters Tt, B_hat, preload, k_bi."""
 PARAM_UNITS: dict[str, str] = {row[0]: row[2] for row in _PARAM_TABLE}
+
+
+def _leaf(owner: str, field: str, value: Any, dtype: Any, unit: str = "") -> jax.Array:
+    """``value`` as a float leaf of ``owner``, or a ValueError that names the field."""
+    try:
+        return jnp.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        unit = f" [{unit}]" if unit else ""
+        raise ValueError(f"{owner}: {field}{unit} must be a number or an array of numbers, got {value!r}") from None
 PARAM_DOCS: dict[str, str] = {row[0]: f"{row[1]} [{row[2]}] ({row[4]})" for row in _PARAM_TABLE}
 
 # Fields that must be > 0, and fields that must be >= 0. Voltage limits may be inf.
@@ -160,7 +169,7 @@ class Params:
         if missing or extra:
             raise ValueError(f"Params.from_dict: missing fields {missing}, unknown fields {extra}")
         dtype = _float_dtype(dtype)
-        return cls(**{k: jnp.asarray(values[k], dtype=dtype) for k in PARAM_FIELDS})
+        return cls(**{k: _leaf("Params", k, values[k], dtype, PARAM_UNITS[k]) for k in PARAM_FIELDS})
 
     def to_dict(self) -> dict[str, Any]:
         """Flat dict ``{symbol: leaf}``; scalar leaves become Python floats."""
@@ -288,8 +297,8 @@ class Gains:
         if extra:
             raise ValueError(f"Gains.from_arrays: unknown field(s) {sorted(extra)}; fields: {CONTROLLER_FIELDS}")
         values = {**_CONTROLLER_DEFAULTS, "N": N, **controller}
-        return cls(*(jnp.asarray(v, dtype=dtype) for v in (kp, ki, kd)),
-                   **{k: jnp.asarray(values[k], dtype=dtype) for k in CONTROLLER_FIELDS})
+        return cls(*(_leaf("Gains", k, v, dtype, _GAIN_UNITS[k]) for k, v in (("kp", kp), ("ki", ki), ("kd", kd))),
+                   **{k: _leaf("Gains", k, values[k], dtype, _GAIN_UNITS[k]) for k in CONTROLLER_FIELDS})
 
     def to_flat(self) -> dict[str, Any]:
         """The gains as a flat dict keyed by ``GAIN_FIELDS`` (``kp0`` ... ``kd2``, ``N``).
@@ -363,6 +372,8 @@ _DEFAULT_GAINS = (
     (20.5591261, 8666.48307, 20.5591261),  # ki [V/(rad s)]
     (8.13611754, 967.284021, 8.13611754),  # kd [V s/rad]
 )
+_GAIN_UNITS = {"kp": "V/rad", "ki": "V/(rad s)", "kd": "V s/rad", "N": "rad/s", "Tt": "s", "B_hat": "m",
+               "preload": "N m", "k_bi": "V/rad"}
 _CONTROLLER_DEFAULTS = {"N": 100.0, "Tt": 0.63, "B_hat": float("nan"), "preload": 0.04, "k_bi": 240.0}
 
 DEFAULT_GAINS_DESIGN = {

@@ -268,3 +268,20 @@ def test_simulate_force_replaces_only_its_own_files(tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) >= {"switched", "drive_only"}
     assert np.isfinite(metrics["switched"]["rmse"]) and (out / "notes.txt").read_text() == "keep"
+
+
+@pytest.mark.parametrize("call, match", [
+    (lambda: jaxsim.Params.default(m="heavy"), r"Params: m \[kg\] must be a number or an array of numbers, got 'heavy'"),
+    (lambda: jaxsim.Gains.from_arrays(["a", "b", "c"], [1.0] * 3, [0.1] * 3),
+     r"Gains: kp \[V/rad\] must be a number or an array of numbers"),
+    (lambda: jaxsim.Gains.from_arrays([1.0] * 3, [1.0] * 3, [0.1] * 3, Tt="slow"), r"Gains: Tt \[s\] must be a number"),
+    (lambda: jaxsim.evaluate(jaxsim.Params.default(), jaxsim.Gains.default(), t_final=0.5, metrics="rmse"),
+     r"metrics is a list of metric names, e\.g\. \['rmse'\], got the string 'rmse'"),
+    (lambda: jaxsim.evaluate(jaxsim.Params.default(), jaxsim.Gains.default(), t_final=0.5, segment_starts=[0.0, 5.0]),
+     r"segment_starts \[s\] must lie before t_final = 0\.5 s"),
+], ids=["params-field", "gains-field", "gains-controller-field", "metrics-string", "segment-after-t_final"])
+def test_bad_values_name_the_argument_its_unit_and_the_rule(no_simulation, call, match):
+    """Refused before any compute (evaluate's segment_starts were accepted, with NaN
+    metrics and failed = 0; a string of metrics was read letter by letter)."""
+    with pytest.raises(ValueError, match=match):
+        call()
