@@ -31,6 +31,8 @@ every key against ``summarize(simulate(...))``):
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import inspect
 from typing import Any, Optional, Sequence
 
 import jax
@@ -560,6 +562,20 @@ class MetricsObserver:
         return xp.stack([xp.where(ok, fields[f], nan) if f in needs_ok else fields[f] for f in STEP_FIELDS])
 
 
+# The keywords evaluate passes on to simulate's preparation (t_final, dt, controller, ...).
+_SIMULATE_OPTIONS = tuple(name for name in inspect.signature(prepare).parameters
+                          if name not in ("params", "gains", "reference"))
+
+
+def _check_option_names(caller: str, options) -> None:
+    """A TypeError naming the caller (not an internal function) for an unknown keyword."""
+    for name in options:
+        if name not in _SIMULATE_OPTIONS:
+            close = difflib.get_close_matches(name, _SIMULATE_OPTIONS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise TypeError(f"{caller}() got an unexpected keyword argument {name!r}{hint}")
+
+
 def evaluate(
     params,
     gains,
@@ -635,6 +651,7 @@ def evaluate(
         # (1.0717 s against 1.0766 s for 4096 x 2 s value-and-gradients, alternating) and
         # a loop level less to compile (5.6 s against 6.4 s in the same run).
         simulate_options = dict(simulate_options, lane_block=0)
+    _check_option_names("evaluate", simulate_options)
     setup = prepare(params, gains, reference, **simulate_options)
     if segment_starts is None:
         segment_starts = reference_segments(reference, setup.t_final)
@@ -659,7 +676,11 @@ def evaluate(
     h = np.asarray(opts["save_every"], dtype) * np.asarray(setup.dt, dtype)
     tab = segment_tables(n_samples, h, starts, dtype)
     first_index = [int(np.argmax(tab["segment"] == k)) if i >= 0 else -1 for k, i in enumerate(tab["last_index"])]
-    if not float(voltage_limit) >= 0:
+    try:
+        voltage_limit = float(voltage_limit)
+    except (TypeError, ValueError):
+        raise ValueError(f"voltage_limit must be a number >= 0 [V] (inf: none), got {voltage_limit!r}") from None
+    if not voltage_limit >= 0:
         raise ValueError(f"voltage_limit must be >= 0 [V] (inf: none), got {voltage_limit!r}")
     observer = MetricsObserver(starts, tuple(first_index), tuple(int(i) for i in tab["last_index"]),
                                float(settling_threshold), voltage_limit=float(voltage_limit),

@@ -178,6 +178,15 @@ def _check_samples(name, signal, n_steps, dt):
             raise ValueError(f"{name} samples were given on dt = {signal.dt} s, simulate uses dt = {dt} s")
 
 
+def _check_types(params, gains) -> None:
+    """Params and Gains, or a ValueError that says how to build them (a dict is common)."""
+    for name, value, cls in (("params", params, Params), ("gains", gains, Gains)):
+        if not isinstance(value, cls):
+            hint = f" (jaxsim.{cls.__name__}.from_dict builds one from a dict)" if isinstance(value, dict) \
+                and cls is Params else ""
+            raise ValueError(f"{name} must be a jaxsim.{cls.__name__}, got {type(value).__name__}{hint}")
+
+
 def _validate(params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
               controller_period, x0, divergence_threshold, mode_temperature=None, anti_windup="clamp",
               disturbance=None, sensor=None):
@@ -418,6 +427,7 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
                              "controller='switched' and the hard mode switch (mode_temperature=None)")
         if np.shape(_drive_only) != ():
             raise ValueError(f"_drive_only must be a boolean scalar, got shape {np.shape(_drive_only)}")
+    _check_types(params, gains)
     params, gains = _lists_as_arrays(params, gains)
     if isinstance(params, Params):
         kind = np.dtype(jnp.result_type(*jax.tree_util.tree_leaves(params)))

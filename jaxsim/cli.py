@@ -47,6 +47,7 @@ import importlib
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 
@@ -84,6 +85,13 @@ class Interrupted(KeyboardInterrupt):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        # argparse reads "-1e-3" as an option (its negative-number pattern has no exponent),
+        # so "--backlash -1e-3" failed as "expected one argument" instead of reaching the
+        # option's own check; numbers in any float notation are values here.
+        self._negative_number_matcher = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|nan)$", re.I)
+
     # argparse prints its usage block and exits from inside parse_args; raising instead
     # lets main() print the one line every other error gets.
     def error(self, message):

@@ -325,6 +325,8 @@ def _cli_cases(tmp):
         ("simulate --t-final not whole", ["simulate", "--t-final", "1", "--dt", "0.3"], 2, "whole number of steps"),
         ("simulate --t-final 0", ["simulate", "--t-final", "0"], 2, "--t-final must be > 0 [s]"),
         ("simulate --backlash < 0", ["simulate", "--backlash=-1e-4"], 2, "--backlash must be >= 0 [m]"),
+        # A negative number in exponent notation after a space (argparse read it as an option).
+        ("simulate --backlash -1e-3", ["simulate", "--backlash", "-1e-3"], 2, "--backlash must be >= 0 [m], got -0.001"),
         ("simulate unknown option", ["simulate", "--nope"], 2, "unrecognized arguments: --nope"),
         ("unknown command", ["simulat"], 2, "invalid choice: 'simulat'"),
         ("tune --steps -3", ["tune", "--steps", "-3"], 2, "--steps must be an integer >= 0, got -3"),

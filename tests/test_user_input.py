@@ -285,3 +285,17 @@ def test_bad_values_name_the_argument_its_unit_and_the_rule(no_simulation, call,
     metrics and failed = 0; a string of metrics was read letter by letter)."""
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_wrong_types_and_misspelt_options_are_named(no_simulation):
+    """simulate(P.to_dict(), G) was an AttributeError, evaluate(t_fnal=...) named the
+    internal prepare(), voltage_limit='x' did not name the argument."""
+    P, G = jaxsim.Params.default(), jaxsim.Gains.default()
+    with pytest.raises(ValueError, match=r"params must be a jaxsim.Params, got dict \(jaxsim.Params.from_dict"):
+        jaxsim.simulate(P.to_dict(), G, t_final=0.1)
+    with pytest.raises(ValueError, match="gains must be a jaxsim.Gains, got"):
+        jaxsim.evaluate(P, G.kp, t_final=0.1)
+    with pytest.raises(TypeError, match=r"evaluate\(\) got an unexpected keyword argument 't_fnal'; did you mean 't_final'"):
+        jaxsim.evaluate(P, G, t_fnal=0.5)
+    with pytest.raises(ValueError, match=r"voltage_limit must be a number >= 0 \[V\] \(inf: none\), got 'x'"):
+        jaxsim.evaluate(P, G, t_final=0.1, voltage_limit="x")
