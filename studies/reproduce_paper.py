@@ -654,7 +654,23 @@ def account_lines(params, tr, sw_seg, do_seg, rmse_sw, rmse_do, ratio, ms_sw, ru
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = argparse.ArgumentParser(prog="reproduce_paper.py", description=__doc__.split("\n\n")[0])
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    check_args(parser, args)
+    return run(args)
+
+
+def check_args(parser: argparse.ArgumentParser, args) -> None:
+    """Refuse bad --t-final, --dt, --t-reverse [s] before anything runs (usage and one line, exit 2)."""
+    from jaxsim.cli import UsageError, check_horizon, check_number
+
+    try:
+        check_horizon(args.t_final, args.dt)
+        check_number("--t-reverse", args.t_reverse, "s", positive=True)
+        if not args.t_reverse < args.t_final:
+            raise UsageError(f"--t-reverse {args.t_reverse:g} s must lie before --t-final {args.t_final:g} s "
+                             "(Table 5 times the step after the reversal)")
+    except UsageError as err:
+        parser.error(str(err))
 
 
 if __name__ == "__main__":

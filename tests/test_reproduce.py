@@ -158,3 +158,16 @@ def test_printed_equations_create_energy():
     s_g = (-c + np.sqrt(c ** 2 + 4 * inertia * mgl)) / (2 * inertia)
     assert out["corrected"]["max_real_eig"] == pytest.approx(s_g, rel=0.01)
     assert 0 < out["corrected"]["energy_ratio"] < 1
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--dt", "0"], "--dt must be > 0 [s], got 0.0"),
+    (["--t-final", "1.0005"], "is not a whole number of steps"),
+    (["--t-reverse", "25"], "--t-reverse 25 s must lie before --t-final 20 s"),
+])
+def test_bad_options_are_refused_before_anything_runs(argv, match, capsys, monkeypatch):
+    """--dt 0 ran a step, then printed a 22-line traceback."""
+    monkeypatch.setattr(STUDY, "run", lambda args: pytest.fail("the study ran"))
+    with pytest.raises(SystemExit) as info:
+        STUDY.main([*argv, "--out", "unused"])
+    assert info.value.code == 2 and match in capsys.readouterr().err
