@@ -229,7 +229,9 @@ def _stepinfo_masked(t, y, mask, yinit, yfinal, settling_threshold, rise_limits,
     dev = jnp.where(mask, jnp.abs(y - yinit), -jnp.inf)
     i_pk = jnp.argmax(dev)
     peak = dev[i_pk]
-    peak_time = t[i_pk]
+    # argmax stops at a NaN sample: the peak is then NaN, and so is its time (not the
+    # NaN sample's time).
+    peak_time = jnp.where(jnp.isnan(peak), jnp.nan, t[i_pk])
 
     nan = jnp.asarray(jnp.nan, dtype=t.dtype)
     return StepInfo(
@@ -461,7 +463,7 @@ def stepinfo_python_control(t, y, *, yfinal=None, settling_threshold=0.02, rise_
 
     i_pk = jnp.argmax(jnp.abs(y))
     peak = jnp.abs(y[i_pk])
-    peak_time = t[i_pk]
+    peak_time = jnp.where(jnp.isnan(peak), jnp.nan, t[i_pk])  # a NaN sample: no peak time
 
     nan = jnp.asarray(jnp.nan, dtype)
     inf = jnp.asarray(jnp.inf, dtype)

@@ -579,3 +579,14 @@ def test_rmse_arrays():
     assert float(rmse_jit(ref + 0.3, ref)) == pytest.approx(0.3, rel=1e-12)
     assert float(rmse_jit(ref + np.sin(t), ref)) == pytest.approx(1 / np.sqrt(2), rel=1e-12)
     np.testing.assert_allclose(rmse_jit(np.stack([ref + 0.1, ref - 0.2]), ref), [0.1, 0.2], rtol=1e-12)
+
+
+def test_a_nan_sample_gives_a_nan_peak_and_peak_time():
+    """A NaN sample made Peak NaN but PeakTime the NaN sample's time (argmax stops at it)."""
+    t = np.linspace(0.0, 5.0, 501)
+    y = 1.0 - np.exp(-2.0 * t)
+    clean = as_floats(si(t, y, yfinal=1.0))
+    y[100] = np.nan
+    s = as_floats(si(t, y, yfinal=1.0))
+    assert np.isnan(s["peak"]) and np.isnan(s["peak_time"]) and np.isnan(s["overshoot"])
+    assert np.isfinite(clean["peak_time"]) and clean["peak_time"] == pytest.approx(5.0)
