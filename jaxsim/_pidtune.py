@@ -257,10 +257,18 @@ def _as_plant(plant) -> StateSpace:
     if isinstance(plant, StateSpace):
         sys = plant
     elif isinstance(plant, (tuple, list)) and len(plant) == 2:
+        for name, coeffs in zip(("numerator", "denominator"), plant):
+            c = np.asarray(coeffs, dtype=float)
+            if not np.all(np.isfinite(c)):
+                raise ValueError(f"pidtune: the plant's {name} coefficients must be finite, got {c.tolist()}")
         sys = tf2ss(*plant)
     else:
         raise ValueError("plant must be a SISO jaxsim StateSpace or a (num, den) tuple of coefficients")
     sys = StateSpace(*(np.asarray(m, dtype=float) for m in (sys.A, sys.B, sys.C, sys.D)))
+    for name, m in zip("ABCD", (sys.A, sys.B, sys.C, sys.D)):
+        if not np.all(np.isfinite(m)):
+            raise ValueError(f"pidtune: the plant's {name} matrix must be finite (a NaN or inf entry: check "
+                             "the parameters it was built from)")
     if not sys.is_siso:
         raise ValueError(f"pidtune needs a SISO plant, got B {sys.B.shape}, C {sys.C.shape}; use .select(input, 0)")
     if np.any(sys.D != 0):

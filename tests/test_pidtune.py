@@ -262,6 +262,13 @@ def test_errors():
         pidtune(([1.0], [1.0, 3.0, 3.0, 1.0]), 5.0, 60.0, "PI")
     with pytest.raises(ValueError, match="SISO"):
         pidtune(linearize(Params.default(dtype=jnp.float64), 0), 8.36, 60.0)
+    # A NaN coefficient or matrix entry (was blamed on the phase margin, or a LinAlgError).
+    with pytest.raises(ValueError, match=r"denominator coefficients must be finite, got \[1.0, nan, 1.0\]"):
+        pidtune(([1.0], [1.0, np.nan, 1.0]))
+    good = mode_plant(Params.default(dtype=jnp.float64), 0)
+    bad = dataclasses.replace(good, A=np.where(np.asarray(good.A) != 0, np.nan, 0.0))
+    with pytest.raises(ValueError, match="matrix must be finite"):
+        pidtune(bad, 8.36)
 
 
 # --------------------------------------------------------------------------------------
