@@ -123,3 +123,25 @@ try:
     __version__ = _metadata.version("jaxsim-backlash")
 except _metadata.PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0+unknown"
+
+
+def _warn_if_unrelated_jaxsim_installed() -> None:
+    """One warning where the unrelated ``jaxsim`` distribution shares this environment.
+
+    That package (a multibody simulator) installs the same import package, ``jaxsim``: in
+    one environment the second install replaces files of the first, and imports then mix
+    the two.
+    """
+    try:
+        other = _metadata.distribution("jaxsim")
+    except _metadata.PackageNotFoundError:
+        return
+    import warnings
+
+    warnings.warn(f"the unrelated 'jaxsim' distribution (version {other.version}) is installed beside "
+                  "'jaxsim-backlash'; both install the package 'jaxsim', so one may have replaced files of "
+                  "the other: keep one per environment (pip uninstall jaxsim, then reinstall jaxsim-backlash)",
+                  RuntimeWarning, stacklevel=2)
+
+
+_warn_if_unrelated_jaxsim_installed()

@@ -299,3 +299,20 @@ def test_wrong_types_and_misspelt_options_are_named(no_simulation):
         jaxsim.evaluate(P, G, t_fnal=0.5)
     with pytest.raises(ValueError, match=r"voltage_limit must be a number >= 0 \[V\] \(inf: none\), got 'x'"):
         jaxsim.evaluate(P, G, t_final=0.1, voltage_limit="x")
+
+
+def test_the_unrelated_jaxsim_distribution_is_named_in_one_warning(monkeypatch):
+    import importlib.metadata as md
+
+    def absent(name):
+        raise md.PackageNotFoundError(name)
+
+    monkeypatch.setattr(jaxsim._metadata, "distribution", absent)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jaxsim._warn_if_unrelated_jaxsim_installed()  # only this package: silent
+    monkeypatch.setattr(jaxsim._metadata, "distribution", lambda name: types.SimpleNamespace(version="0.4.2"))
+    with pytest.warns(RuntimeWarning, match=r"the unrelated 'jaxsim' distribution \(version 0.4.2\)"):
+        jaxsim._warn_if_unrelated_jaxsim_installed()
