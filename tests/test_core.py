@@ -125,6 +125,7 @@ def test_native_batch_over_backlash_equals_loop():
         np.testing.assert_allclose(batched.u[i], single.u, rtol=1e-9, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_vmap_over_backlash_and_gains_equals_loop():
     bs = jnp.array([5e-5, 2e-4, 5e-4])
     scales = jnp.array([0.8, 1.0, 1.25])

@@ -76,7 +76,7 @@ SLOW = pytest.mark.slow  # the full tier (--full)
 @pytest.mark.parametrize("options", [
     pytest.param(dict(controller="drive_only"), marks=SLOW),
     pytest.param(dict(controller_period=5e-3), marks=SLOW),
-    dict(controller_period=4e-3, controller="drive_only", save_every=8),
+    pytest.param(dict(controller_period=4e-3, controller="drive_only", save_every=8), marks=SLOW),
     pytest.param(dict(save_every=7, t_final=2.8), marks=SLOW),
     pytest.param(dict(method="heun", contact_law="no_pull"), marks=SLOW),
     pytest.param(dict(mode_temperature=1e-3), marks=SLOW),
