@@ -316,3 +316,26 @@ def test_the_unrelated_jaxsim_distribution_is_named_in_one_warning(monkeypatch):
     monkeypatch.setattr(jaxsim._metadata, "distribution", lambda name: types.SimpleNamespace(version="0.4.2"))
     with pytest.warns(RuntimeWarning, match=r"the unrelated 'jaxsim' distribution \(version 0.4.2\)"):
         jaxsim._warn_if_unrelated_jaxsim_installed()
+
+
+@pytest.mark.slow
+def test_the_wheel_carries_the_license_the_type_marker_and_the_metadata(tmp_path):
+    """pip wheel . (an isolated build, as pip install does): the LICENSE, py.typed, the
+    version floors and the classifiers are in the wheel a user installs."""
+    import subprocess
+    import sys
+    import zipfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(tmp_path), str(root)],
+                   check=True, capture_output=True, text=True)
+    wheel, = tmp_path.glob("jaxsim_backlash-*.whl")
+    with zipfile.ZipFile(wheel) as zf:
+        names = zf.namelist()
+        meta = zf.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    assert "jaxsim/py.typed" in names and "jaxsim/_simulate.py" in names
+    assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names), names
+    assert not any(n.startswith(("tests/", "studies/", "benchmarks/", "results/")) for n in names)
+    assert "License-Expression: MIT" in meta and "Requires-Python: >=3.11" in meta
+    assert "Classifier: Typing :: Typed" in meta and "Requires-Dist: jax>=0.8.0" in meta
