@@ -158,7 +158,8 @@ def summarize(traj: Trajectory, segment_starts: Optional[Sequence[float]] = None
         # ``reference_segments`` leaves out a jump at t_final).
         segment_starts = [s for s in segment_starts_from_ref(t, np.asarray(traj.ref)) if s < t[-1]] or [float(t[0])]
     starts = tuple(float(s) for s in segment_starts)
-    _check_options("segment_stepinfo", settling_threshold, (0.1, 0.9))
+    if starts:  # segment_stepinfo's own check, on the concrete value (inside the jit it is traced)
+        _check_options("segment_stepinfo", settling_threshold, (0.1, 0.9))
     out = _summarize(traj, starts, settling_threshold, voltage_limit)
     return {k: out[k] for k in metric_names(len(starts)) if k in out}  # jit returns keys sorted
 
