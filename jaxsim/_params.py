@@ -57,15 +57,6 @@ GAIN_FIELDS: tuple[str, ...] = tuple(f"{g}{k}" for g in ("kp", "ki", "kd") for k
 positive contact, 1 gap, 2 negative contact), the derivative filter N and the
 compensation parameters Tt, B_hat, preload, k_bi."""
 PARAM_UNITS: dict[str, str] = {row[0]: row[2] for row in _PARAM_TABLE}
-
-
-def _leaf(owner: str, field: str, value: Any, dtype: Any, unit: str = "") -> jax.Array:
-    """``value`` as a float leaf of ``owner``, or a ValueError that names the field."""
-    try:
-        return jnp.asarray(value, dtype=dtype)
-    except (TypeError, ValueError):
-        unit = f" [{unit}]" if unit else ""
-        raise ValueError(f"{owner}: {field}{unit} must be a number or an array of numbers, got {value!r}") from None
 PARAM_DOCS: dict[str, str] = {row[0]: f"{row[1]} [{row[2]}] ({row[4]})" for row in _PARAM_TABLE}
 
 # Fields that must be > 0, and fields that must be >= 0. Voltage limits may be inf.
@@ -375,6 +366,16 @@ _DEFAULT_GAINS = (
 _GAIN_UNITS = {"kp": "V/rad", "ki": "V/(rad s)", "kd": "V s/rad", "N": "rad/s", "Tt": "s", "B_hat": "m",
                "preload": "N m", "k_bi": "V/rad"}
 _CONTROLLER_DEFAULTS = {"N": 100.0, "Tt": 0.63, "B_hat": float("nan"), "preload": 0.04, "k_bi": 240.0}
+
+
+def _leaf(owner: str, field: str, value: Any, dtype: Any, unit: str = "") -> jax.Array:
+    """``value`` as a float leaf of ``owner``, or a ValueError that names the field."""
+    try:
+        return jnp.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        unit = f" [{unit}]" if unit else ""
+        raise ValueError(f"{owner}: {field}{unit} must be a number or an array of numbers, got {value!r}") from None
+
 
 DEFAULT_GAINS_DESIGN = {
     "form": "PID2Z",

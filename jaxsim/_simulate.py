@@ -100,16 +100,13 @@ def _leaf_batch_shape(params: Params, gains: Gains, x0, disturbance=None, sensor
 def _lists_as_arrays(params, gains):
     """``params`` and ``gains`` with fields given as Python lists or tuples made arrays (a
     list would be a pytree node, not a leaf), in the dtype of the other parameters."""
-    def lists(obj):
-        if not dataclasses.is_dataclass(obj):
-            return ()  # _validate names the wrong type
+    def lists(obj):  # obj is a Params or a Gains (prepare checked, _check_types)
         return tuple(f.name for f in dataclasses.fields(obj) if isinstance(getattr(obj, f.name), (list, tuple)))
 
     lp, lg = lists(params), lists(gains)
     if not (lp or lg):
         return params, gains
-    rest = [getattr(params, f.name) for f in dataclasses.fields(params) if f.name not in lp] \
-        if dataclasses.is_dataclass(params) else []
+    rest = [getattr(params, f.name) for f in dataclasses.fields(params) if f.name not in lp]
     dtype = jnp.result_type(*rest) if rest else jnp.result_type(float)
     as_arrays = lambda obj, names: dataclasses.replace(obj, **{k: np.asarray(getattr(obj, k), dtype) for k in names})
     return (as_arrays(params, lp) if lp else params), (as_arrays(gains, lg) if lg else gains)
@@ -179,7 +176,8 @@ def _check_samples(name, signal, n_steps, dt):
 
 
 def _check_types(params, gains) -> None:
-    """Params and Gains, or a ValueError that says how to build them (a dict is common)."""
+    """Params and Gains, or a ValueError that says how to build them (a dict is common);
+    prepare calls it first, so everything after it may read their fields."""
     for name, value, cls in (("params", params, Params), ("gains", gains, Gains)):
         if not isinstance(value, cls):
             hint = f" (jaxsim.{cls.__name__}.from_dict builds one from a dict)" if isinstance(value, dict) \
@@ -190,10 +188,6 @@ def _check_types(params, gains) -> None:
 def _validate(params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
               controller_period, x0, divergence_threshold, mode_temperature=None, anti_windup="clamp",
               disturbance=None, sensor=None):
-    if not isinstance(params, Params):
-        raise ValueError(f"params must be a jaxsim.Params, got {type(params).__name__}")
-    if not isinstance(gains, Gains):
-        raise ValueError(f"gains must be a jaxsim.Gains, got {type(gains).__name__}")
     if controller not in CONTROLLERS:
         raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
     if contact_law not in CONTACT_LAWS:
@@ -429,11 +423,10 @@ def prepare(params, gains, reference=None, *, t_final=DEFAULT_T_FINAL, dt=DEFAUL
             raise ValueError(f"_drive_only must be a boolean scalar, got shape {np.shape(_drive_only)}")
     _check_types(params, gains)
     params, gains = _lists_as_arrays(params, gains)
-    if isinstance(params, Params):
-        kind = np.dtype(jnp.result_type(*jax.tree_util.tree_leaves(params)))
-        if not jnp.issubdtype(kind, jnp.floating):
-            raise ValueError(f"params must hold floating-point values (float32 or float64), got {kind}: "
-                             "e.g. Params.default(dtype='float32')")
+    kind = np.dtype(jnp.result_type(*jax.tree_util.tree_leaves(params)))
+    if not jnp.issubdtype(kind, jnp.floating):
+        raise ValueError(f"params must hold floating-point values (float32 or float64), got {kind}: "
+                         "e.g. Params.default(dtype='float32')")
     reference = paper_reference(dtype=jnp.result_type(params.m)) if reference is None else reference
     dt, n_steps, sample_every = _validate(
         params, gains, reference, t_final, dt, controller, contact_law, method, save_every,
